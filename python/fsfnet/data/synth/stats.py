@@ -1,0 +1,82 @@
+"""How close a dataset is to real Occ3D: class distribution and Copy-Paste difficulty.
+
+A plain NumPy yardstick for the synthetic world (the published metrics live in
+``fsfnet.metrics``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from fsfnet.labels import CLASS_NAMES, FREE, NUM_SEMANTIC
+
+# Share of each class among the occupied voxels of real Occ3D-nuScenes (DESIGN.md), percent.
+REAL_OCCUPIED_PERCENT: dict[str, float] = {
+    "others": 0.17,
+    "barrier": 0.35,
+    "bicycle": 0.03,
+    "bus": 0.4,
+    "car": 3.1,
+    "construction_vehicle": 0.13,
+    "motorcycle": 0.03,
+    "pedestrian": 0.4,
+    "traffic_cone": 0.08,
+    "trailer": 0.4,
+    "truck": 1.1,
+    "driveable_surface": 32.0,
+    "other_flat": 0.8,
+    "sidewalk": 9.4,
+    "terrain": 11.2,
+    "manmade": 19.3,
+    "vegetation": 21.2,
+}
+REAL_FREE_FRACTION = 0.775
+
+
+def real_distribution() -> np.ndarray:
+    """(17,) the real occupied-class distribution, normalised to sum 1."""
+    values = np.array([REAL_OCCUPIED_PERCENT[name] for name in CLASS_NAMES[:NUM_SEMANTIC]])
+    return values / values.sum()
+
+
+def label_counts(frames: Iterable[np.ndarray]) -> np.ndarray:
+    """(18,) voxel counts of every label over some frames."""
+    counts = np.zeros(FREE + 1, np.int64)
+    for frame in frames:
+        counts += np.bincount(np.asarray(frame).reshape(-1), minlength=FREE + 1)[: FREE + 1]
+    return counts
+
+
+def tv_distance(counts: np.ndarray) -> float:
+    """Total-variation distance between the occupied-class distribution and real Occ3D's."""
+    occupied = counts[:NUM_SEMANTIC].astype(np.float64)
+    if occupied.sum() == 0:
+        return 1.0
+    return float(0.5 * np.abs(occupied / occupied.sum() - real_distribution()).sum())
+
+
+def copy_last_scores(pairs: Iterable[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float]:
+    """(IoU, mIoU) in percent of predicting ``target`` with ``last`` over all pairs.
+
+    Counts are summed over the pairs; mIoU averages the classes present in the targets.
+    """
+    tp = np.zeros(NUM_SEMANTIC + 1, np.int64)  # last slot: binary occupancy
+    pred = np.zeros_like(tp)
+    true = np.zeros_like(tp)
+    for last, target in pairs:
+        last, target = np.asarray(last).reshape(-1), np.asarray(target).reshape(-1)
+        same = last == target
+        tp[:NUM_SEMANTIC] += np.bincount(target[same], minlength=FREE + 1)[:NUM_SEMANTIC]
+        pred[:NUM_SEMANTIC] += np.bincount(last, minlength=FREE + 1)[:NUM_SEMANTIC]
+        true[:NUM_SEMANTIC] += np.bincount(target, minlength=FREE + 1)[:NUM_SEMANTIC]
+        occ_last, occ_target = last != FREE, target != FREE
+        tp[-1] += int(np.count_nonzero(occ_last & occ_target))
+        pred[-1] += int(np.count_nonzero(occ_last))
+        true[-1] += int(np.count_nonzero(occ_target))
+    union = true + pred - tp
+    iou = 100.0 * tp[-1] / max(union[-1], 1)
+    present = true[:NUM_SEMANTIC] > 0
+    miou = 100.0 * float(np.mean(tp[:NUM_SEMANTIC][present] / union[:NUM_SEMANTIC][present]))
+    return float(iou), miou
