@@ -1,0 +1,120 @@
+"""``fsfnet eval``: score forecasting methods on a dataset split, print the paper's tables.
+
+Example::
+
+    fsfnet eval --data DIR --split val --method copy,bevflow --out runs/eval --vis 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from fsfnet.errors import InputError
+from fsfnet.labels import GRID_SHAPE
+
+
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments shared by ``fsfnet eval`` and ``fsfnet vis``."""
+    parser.add_argument("--data", required=True, help="dataset folder holding gts/ and pickles")
+    parser.add_argument("--split", default="val", help="split name (default: val)")
+    parser.add_argument("--info-file", default=None, help="info pickle, if not in --data")
+    parser.add_argument(
+        "--method",
+        default="copy,bevflow",
+        help="comma-separated methods: copy, bevflow, bevflow-cv, or learned ones "
+        "(fsfnet, vq-mamba, ...) with --checkpoint (default: copy,bevflow)",
+    )
+    parser.add_argument("--checkpoint", default=None, help="FSF-Net checkpoint for learned methods")
+    parser.add_argument("--device", default=None, help="torch device for learned methods")
+    parser.add_argument("--history", type=int, default=None, help="history frames (default 4)")
+    parser.add_argument("--future", type=int, default=None, help="future frames (default 4)")
+    parser.add_argument(
+        "--grid",
+        type=int,
+        nargs=3,
+        default=list(GRID_SHAPE),
+        metavar=("X", "Y", "Z"),
+        help="frame shape of the dataset (default: 200 200 16)",
+    )
+    parser.add_argument(
+        "--ego-motion",
+        action="store_true",
+        help="give BEV flow the known future ego motion (as peers given future poses)",
+    )
+    parser.add_argument("--limit", type=int, default=None, help="evaluate the first N samples")
+    parser.add_argument("--batch-size", type=int, default=1, help="samples per batch")
+    parser.add_argument("--out", default=None, help="folder for results.json/csv and pictures")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_data_arguments(parser)
+    parser.add_argument(
+        "--protocol",
+        choices=("occworld", "occ3d"),
+        default="occworld",
+        help="metric protocol: occworld (all voxels; default) or occ3d (mask_camera)",
+    )
+    parser.add_argument(
+        "--axis-aligned-box",
+        action="store_true",
+        help="collision test with the references' axis-aligned ego box (default: rotated)",
+    )
+    parser.add_argument("--vis", type=int, default=0, metavar="N", help="draw N samples")
+
+
+def open_data(args: argparse.Namespace) -> Any:
+    """The split's windows (defaults: 4 history + 4 future, the paper's)."""
+    from fsfnet.data.occ3d import OccWindows
+
+    history = 4 if args.history is None else args.history
+    future = 4 if args.future is None else args.future
+    if history < 2 or future < 1:
+        raise InputError(f"--history must be >= 2 and --future >= 1, got {history}, {future}")
+    return OccWindows(
+        args.data,
+        args.split,
+        history,
+        future,
+        info_file=args.info_file,
+        grid=tuple(args.grid),
+    )
+
+
+def build_methods(args: argparse.Namespace) -> list[Any]:
+    """The methods named by ``--method``."""
+    from fsfnet.evaluate.methods import build_method
+
+    names = [n.strip() for n in args.method.split(",") if n.strip()]
+    if not names:
+        raise InputError("--method must name at least one method, e.g. copy,bevflow")
+    return [build_method(n, args.checkpoint, args.device, args.ego_motion) for n in names]
+
+
+def run(args: argparse.Namespace) -> int:
+    from fsfnet.evaluate.report import markdown, write_results
+    from fsfnet.evaluate.runner import evaluate
+
+    if args.vis and not args.out:
+        raise InputError("--vis needs --out DIR to write the pictures into")
+    data = open_data(args)
+    results = evaluate(
+        data,
+        build_methods(args),
+        args.protocol,
+        batch_size=args.batch_size,
+        limit=args.limit,
+        keep_examples=args.vis if args.out else 0,
+        rotate_ego_box=not args.axis_aligned_box,
+    )
+    sys.stdout.write(markdown(results))
+    if args.out:
+        json_path, csv_path = write_results(results, args.out)
+        print(f"wrote {json_path} and {csv_path}")
+        if args.vis:
+            from fsfnet.viz import draw_examples
+
+            paths = draw_examples(results.examples, args.out)
+            print(f"wrote {len(paths)} pictures into {args.out}")
+    return 0

@@ -1,0 +1,131 @@
+"""Forecasting methods behind one interface, so the runner can score them side by side.
+
+A method takes a batch (the dict of docs/internals.md "A sample", stacked along a batch
+axis, as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by
+name: ``copy``, ``bevflow``, ``bevflow-cv`` and the learned ones from a checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from fsfnet.errors import InputError
+
+BASELINES: tuple[str, ...] = ("copy", "bevflow", "bevflow-cv")
+DISPLAY_NAMES: dict[str, str] = {
+    "copy": "Copy-Paste",
+    "bevflow": "BEV-Flow",
+    "bevflow-cv": "BEV-Flow (const. vel.)",
+    "vq-mamba": "VQ-Mamba",
+    "fsfnet": "FSF-Net",
+    "no-fusion": "w/o Quality-Fusion",
+    "constant-velocity": "Constant velocity",
+}
+
+
+@dataclass
+class Prediction:
+    """A method's forecast for a batch."""
+
+    labels: np.ndarray  # uint8 (B, F, X, Y, Z)
+    traj: np.ndarray | None = None  # float32 (B, F, 2), planning
+
+
+class Method(Protocol):
+    """Anything with a ``name`` and ``predict(batch) -> Prediction``."""
+
+    name: str
+
+    def predict(self, batch: dict[str, Any]) -> Prediction: ...
+
+
+def future_steps(batch: dict[str, Any], default: int = 4) -> int:
+    """How many frames to forecast: the batch's future length when it has one."""
+    if "future" in batch:
+        return int(np.shape(batch["future"])[1])
+    if "future_traj" in batch:
+        return int(np.shape(batch["future_traj"])[1])
+    return default
+
+
+def history_of(batch: dict[str, Any]) -> np.ndarray:
+    """The batch's history as a uint8 ``(B, H, X, Y, Z)`` numpy array."""
+    history = np.asarray(batch["history"])
+    if history.ndim != 5 or history.dtype != np.uint8:
+        raise InputError(f"batch['history'] must be uint8 (B, H, X, Y, Z), got {history.shape}")
+    return history
+
+
+class CopyLast:
+    """Copy-Paste: the last history frame repeated for every future frame (no trajectory)."""
+
+    name = "copy"
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        history = history_of(batch)
+        steps = future_steps(batch)
+        return Prediction(labels=np.repeat(history[:, -1:], steps, axis=1))
+
+
+class BEVFlow:
+    """The coarse BEV-flow forecast of :func:`fsfnet.bevflow.forecast` (no learning).
+
+    ``ego_motion=True`` hands the batch's known future ego motion
+    (``rel_motion[:, H-1:]``) to the engine, as the peers that use future poses do.
+    """
+
+    def __init__(self, name: str, motion: str | None = None, ego_motion: bool = False) -> None:
+        self.name = name
+        self.motion = motion
+        self.ego_motion = ego_motion
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        from fsfnet import bevflow
+
+        history = history_of(batch)
+        steps = future_steps(batch)
+        kwargs: dict[str, Any] = {}
+        if self.motion is not None:
+            kwargs["motion"] = self.motion
+        if self.ego_motion:
+            if "rel_motion" not in batch:
+                raise InputError("ego_motion=True needs batch['rel_motion'] (B, H + F - 1, 4, 4)")
+            h = history.shape[1]
+            kwargs["ego_motion"] = np.asarray(batch["rel_motion"], dtype=np.float64)[:, h - 1 :]
+        labels = bevflow.forecast(history, steps=steps, **kwargs)  # type: ignore[attr-defined]
+        return Prediction(labels=np.asarray(labels, dtype=np.uint8))
+
+
+def build_method(
+    name: str,
+    checkpoint: str | None = None,
+    device: str | None = None,
+    ego_motion: bool = False,
+) -> Method:
+    """A forecasting method by name.
+
+    ``copy``, ``bevflow`` and ``bevflow-cv`` need nothing; any other name (``fsfnet``,
+    ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net ``checkpoint``.
+    """
+    if name == "copy":
+        return CopyLast()
+    if name == "bevflow":
+        return BEVFlow("bevflow", ego_motion=ego_motion)
+    if name == "bevflow-cv":
+        return BEVFlow("bevflow-cv", motion="constant-velocity", ego_motion=ego_motion)
+    if checkpoint is None:
+        raise InputError(
+            f"method {name!r} is learned and needs a checkpoint; the baselines are {BASELINES}"
+        )
+    from fsfnet.models.fsfnet import FSFNet  # lazily: torch model, maybe not built yet
+
+    model = FSFNet.load(checkpoint, device)
+    return model.method(name, ego_motion=ego_motion)
+
+
+def display_name(name: str) -> str:
+    """The paper's name of a method (``copy`` -> ``Copy-Paste``)."""
+    return DISPLAY_NAMES.get(name, name)

@@ -1,0 +1,65 @@
+"""Pictures: orientation, palette, exposed voxel faces, and files that really get written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+
+from fsfnet.labels import FREE, PALETTE
+from fsfnet.viz import bev_image, class_legend, draw_forecast, draw_voxels, voxel_faces
+
+
+def _frame() -> np.ndarray:
+    return np.full((6, 5, 3), FREE, dtype=np.uint8)
+
+
+def test_bev_image_is_turned_forward_up_left_left() -> None:
+    volume = _frame()
+    volume[5, 0, 0] = 4  # far ahead (largest x), far right (smallest y): a car
+    volume[0, 4, 2] = 11  # behind, left
+    volume[0, 4, 0] = 7  # below the road voxel: hidden from above
+    image = bev_image(volume)
+    assert image.shape == (6, 5, 3)
+    np.testing.assert_allclose(image[0, -1], np.array(PALETTE[4]) / 255)  # top right
+    np.testing.assert_allclose(image[-1, 0], np.array(PALETTE[11]) / 255)  # bottom left
+    np.testing.assert_allclose(image[2, 2], [1.0, 1.0, 1.0])  # free is background
+
+
+def test_voxel_faces_drop_shared_faces_and_bottoms() -> None:
+    volume = _frame()
+    volume[2, 2, 1] = 4
+    quads, colors = voxel_faces(volume)
+    assert quads.shape == (5, 4, 3)  # top and four sides
+    np.testing.assert_allclose(colors.max(axis=0), np.array(PALETTE[4]) / 255)  # top unshaded
+    volume[3, 2, 1] = 4  # a neighbour along x hides one face of each
+    assert voxel_faces(volume)[0].shape[0] == 8
+    assert quads[:, :, 2].min() == 1 and quads[:, :, 2].max() == 2  # in voxel units
+
+
+def test_legend_lists_present_classes_only() -> None:
+    volume = _frame()
+    volume[0, 0, 0] = 11
+    volume[1, 1, 1] = 4
+    assert [p.get_label() for p in class_legend([volume])] == ["car", "driveable_surface"]
+
+
+def test_pictures_are_written(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.choice([4, 11, 15, FREE], size=(3, 20, 20, 4)).astype(np.uint8)
+    traj = np.array([[1.0, 0.0], [2.0, 0.2], [3.0, 0.5]], dtype=np.float32)
+    path = draw_forecast(
+        frames[:2],
+        frames,
+        {"copy": np.repeat(frames[1:2], 3, axis=0)},
+        tmp_path / "f.png",
+        true_traj=traj,
+        pred_trajs={"copy": traj * 1.1},
+        voxel_size=0.4,
+    )
+    image = matplotlib.image.imread(path)
+    assert image.shape[0] > 400 and image.shape[1] > 600  # 3 rows x 3 columns + legend
+    assert image[..., :3].std() > 0.1  # not a blank canvas
+    cube = draw_voxels({"a": frames[0]}, tmp_path / "v.png", crop=10)
+    assert matplotlib.image.imread(cube)[..., :3].std() > 0.05
