@@ -1,7 +1,278 @@
-"""Coarse BEV-flow forecasting (placeholder until the Rust engine lands)."""
+"""Coarse BEV-flow forecasting (FSF-Net, Appendix A), backed by the Rust engine.
+
+A frame is a uint8 label volume ``(X, Y, Z)`` (label 17 = free). A homography is a float64
+``(3, 3)`` array with ``H[2, 2] == 1`` mapping a pixel ``(u, v, 1)`` of frame t-1 to frame t,
+where ``u`` is the axis-1 index and ``v`` the axis-0 index (OpenCV's ``(x, y)`` for an image
+whose rows are axis 0), so results compare directly with ``cv2.findHomography`` and
+``cv2.warpPerspective``.
+
+Every function releases the GIL while Rust runs; bad input raises
+:class:`fsfnet.errors.InputError` (a ``ValueError``) naming the argument.
+"""
 
 from __future__ import annotations
 
-from fsfnet import _bevflow
+from collections.abc import Sequence
+from typing import Literal
 
-FREE = _bevflow.FREE
+import numpy as np
+from numpy.typing import ArrayLike
+
+from fsfnet import _bevflow
+from fsfnet.errors import InputError
+from fsfnet.geometry import homography_from_motion
+from fsfnet.labels import VOXEL_SIZE
+
+__all__ = [
+    "FREE",
+    "estimate_homography",
+    "find_homography",
+    "flow",
+    "forecast",
+    "height_map",
+    "warp",
+]
+
+FREE: int = _bevflow.FREE
+
+Motion = Literal["last-pair", "constant-velocity"]
+Model = Literal["homography", "rigid"]
+
+
+def _uint8(value: ArrayLike, name: str, form: str) -> np.ndarray:
+    array = np.asarray(value)
+    if array.dtype != np.uint8:
+        raise InputError(f"{name}: expected {form} of dtype uint8, got dtype {array.dtype}")
+    return array
+
+
+def _float64(value: ArrayLike, name: str, form: str) -> np.ndarray:
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name}: expected {form}, got {type(value).__name__}") from error
+    if array.dtype.kind not in "fiu":
+        raise InputError(f"{name}: expected {form} of real numbers, got dtype {array.dtype}")
+    return np.ascontiguousarray(array, dtype=np.float64)
+
+
+def _count(value: object, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise InputError(f"{name}: expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def _positive(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InputError(f"{name}: expected a number > 0, got {value!r}")
+    number = float(value)
+    if not (np.isfinite(number) and number > 0):
+        raise InputError(f"{name}: expected a finite number > 0, got {value}")
+    return number
+
+
+def height_map(vol: ArrayLike) -> np.ndarray:
+    """Height map of label volumes.
+
+    Args:
+        vol: uint8 labels ``(..., X, Y, Z)``, values 0..17.
+
+    Returns:
+        uint8 ``(..., X, Y)``: 1 + index of the highest non-free voxel of each column,
+        0 for an empty column.
+    """
+    return _bevflow.height_map(_uint8(vol, "vol", "labels (..., X, Y, Z)"))
+
+
+def find_homography(
+    src_pts: ArrayLike,
+    dst_pts: ArrayLike,
+    ransac_threshold: float = 3.0,
+    max_iters: int = 2000,
+    confidence: float = 0.995,
+    seed: int = 0,
+    refine: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC homography on given correspondences, like ``cv2.findHomography(..., RANSAC)``.
+
+    4-point samples solved by normalised DLT, inlier when the squared reprojection error is
+    at most ``ransac_threshold ** 2``, adaptive iteration count, refit on all inliers, then
+    Levenberg-Marquardt refinement (``refine``). Deterministic for a ``seed``.
+
+    Args:
+        src_pts: ``(N, 2)`` points ``(u, v)``, N >= 4.
+        dst_pts: ``(N, 2)`` points, the images of ``src_pts``.
+
+    Returns:
+        ``(H, inlier_mask)``: float64 ``(3, 3)`` and bool ``(N,)`` (inliers of the returned
+        ``H``). When no sample gives a model (degenerate points) the identity and an all-False
+        mask.
+    """
+    form = "an (N, 2) array of points"
+    return _bevflow.find_homography(
+        _float64(src_pts, "src_pts", form),
+        _float64(dst_pts, "dst_pts", form),
+        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
+        max_iters=_count(max_iters, "max_iters", 1),
+        confidence=float(confidence),
+        seed=_count(seed, "seed", 0),
+        refine=bool(refine),
+    )
+
+
+def estimate_homography(
+    h0: ArrayLike,
+    h1: ArrayLike,
+    ransac_threshold: float = 1.0,
+    seed: int = 0,
+    model: Model = "rigid",
+) -> tuple[np.ndarray, float]:
+    """Homography from height map ``h0`` to ``h1`` and its inlier ratio.
+
+    Corners of ``h0`` (Shi-Tomasi, spread over the map; flat ground has none) are tracked
+    into ``h1`` by pyramidal Lucas-Kanade with a forward-backward check, then fitted by
+    :func:`find_homography`'s RANSAC with ``ransac_threshold`` (cells); every corner is then
+    tracked again from that first fit and fitted once more.
+
+    Args:
+        h0, h1: uint8 height maps ``(X, Y)`` of the same shape (see :func:`height_map`).
+        model: ``"rigid"`` (default): the rotation + translation closest to the RANSAC
+            inliers, the exact model of ego motion on a BEV grid, which extrapolates well where
+            the inliers cover only part of the map; or ``"homography"``: the refined RANSAC
+            homography itself, as in the paper.
+
+    Returns:
+        ``(H, inlier_ratio)``; the identity and 0.0 when the maps carry too little structure
+        or the fit is not a plausible ego motion (never a wild matrix).
+    """
+    form = "a height map (X, Y)"
+    return _bevflow.estimate_homography(
+        _uint8(h0, "h0", form),
+        _uint8(h1, "h1", form),
+        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
+        seed=_count(seed, "seed", 0),
+        model=model,
+    )
+
+
+def flow(H: ArrayLike, shape: Sequence[int]) -> np.ndarray:
+    """BEV scene flow ``H p - p`` (paper Eq. 3) on a grid.
+
+    Args:
+        H: float64 ``(3, 3)`` homography.
+        shape: the grid, ``(X, Y)`` or ``(X, Y, Z)``.
+
+    Returns:
+        float32 ``(X, Y, 2)``: ``flow[i, j] = (u' - u, v' - v)`` for the pixel
+        ``(u, v) = (j, i)``, i.e. channel 0 along axis 1 and channel 1 along axis 0.
+    """
+    if not isinstance(shape, Sequence) or len(shape) not in (2, 3):
+        raise InputError(f"shape: expected (X, Y) or (X, Y, Z), got {shape!r}")
+    rows = _count(shape[0], "shape", 1)
+    cols = _count(shape[1], "shape", 1)
+    return _bevflow.flow(_float64(H, "H", "a (3, 3) homography"), rows, cols)
+
+
+def warp(vol: ArrayLike, H: ArrayLike) -> np.ndarray:
+    """Nearest-neighbour column warp of label volumes.
+
+    Each output column ``p`` takes the source column nearest to ``H^-1 p``; columns from
+    outside the grid become free (17). Equals ``cv2.warpPerspective(slice, H, (Y, X),
+    flags=INTER_NEAREST, borderValue=17)`` applied to every ``z`` slice.
+
+    Args:
+        vol: uint8 labels ``(..., X, Y, Z)``; every frame is warped by the same ``H``.
+        H: float64 ``(3, 3)`` invertible homography.
+    """
+    return _bevflow.warp(
+        _uint8(vol, "vol", "labels (..., X, Y, Z)"), _float64(H, "H", "a (3, 3) homography")
+    )
+
+
+def _ego_homographies(
+    ego_motion: ArrayLike, steps: int, grid_shape: tuple[int, int], voxel_size: float
+) -> np.ndarray:
+    """``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies from homographies or 4x4 motions."""
+    form = "(steps, 3, 3) homographies or (steps, 4, 4) ego motions, optionally with a batch axis"
+    motions = _float64(ego_motion, "ego_motion", form)
+    if motions.ndim not in (3, 4) or motions.shape[-2:] not in ((3, 3), (4, 4)):
+        raise InputError(f"ego_motion: expected {form}, got shape {motions.shape}")
+    if motions.shape[-3] != steps:
+        raise InputError(
+            f"ego_motion: expected one motion per step ({steps}), got {motions.shape[-3]}"
+        )
+    if not np.all(np.isfinite(motions)):
+        raise InputError("ego_motion: expected finite values, found NaN or inf")
+    if motions.shape[-1] == 3:
+        return motions
+    flat = motions.reshape(-1, 4, 4)
+    converted = [homography_from_motion(rel, grid_shape, voxel_size) for rel in flat]
+    return np.stack(converted).reshape((*motions.shape[:-2], 3, 3))
+
+
+def forecast(
+    history: ArrayLike,
+    steps: int = 4,
+    motion: Motion = "last-pair",
+    ego_motion: ArrayLike | None = None,
+    *,
+    voxel_size: float = VOXEL_SIZE,
+    ransac_threshold: float = 1.0,
+    seed: int = 0,
+    threads: int | None = None,
+    model: Model = "rigid",
+) -> np.ndarray:
+    """The coarse BEV-flow forecast: the last history frame warped by ``H^k``, k = 1..steps.
+
+    Args:
+        history: uint8 labels ``(T, X, Y, Z)``, or a batch ``(B, T, X, Y, Z)`` forecast in
+            parallel; T >= 2 unless ``ego_motion`` is given.
+        steps: number of future frames, >= 1.
+        motion: ``"last-pair"`` (the paper: ``H`` between the last two frames) or
+            ``"constant-velocity"`` (the median rigid motion of all consecutive pairs, so one
+            bad pair cannot wreck the forecast).
+        ego_motion: known future ego motion used instead of the estimate: ``steps``
+            homographies ``(steps, 3, 3)`` (step k maps frame T-1+k-1 to T-1+k, in pixels)
+            or ``steps`` relative ego motions ``(steps, 4, 4)``, ``rel = inv(E[t+1]) @ E[t]``;
+            a leading batch axis ``B`` gives one list per sequence.
+        voxel_size: metres per cell, to turn 4x4 ego motions into homographies.
+        ransac_threshold: inlier threshold of the estimate, in cells.
+        seed: RANSAC seed (the result is deterministic for a seed).
+        threads: rayon threads for the batch (None: all cores, or ``RAYON_NUM_THREADS``).
+        model: the estimated motion model, see :func:`estimate_homography`.
+
+    Returns:
+        uint8 ``(steps, X, Y, Z)``, or ``(B, steps, X, Y, Z)`` for a batch.
+    """
+    labels = _uint8(history, "history", "labels (T, X, Y, Z) or (B, T, X, Y, Z)")
+    steps = _count(steps, "steps", 1)
+    homographies = None
+    if ego_motion is not None:
+        if labels.ndim not in (4, 5):
+            raise InputError(
+                f"history: expected (T, X, Y, Z) or (B, T, X, Y, Z), got shape {labels.shape}"
+            )
+        grid = (labels.shape[-3], labels.shape[-2])
+        homographies = _ego_homographies(
+            ego_motion, steps, grid, _positive(voxel_size, "voxel_size")
+        )
+        if homographies.ndim == 4 and (
+            labels.ndim != 5 or homographies.shape[0] != labels.shape[0]
+        ):
+            batch = labels.shape[0] if labels.ndim == 5 else "no batch"
+            raise InputError(
+                f"ego_motion: a batch axis must match history's B ({batch}), "
+                f"got {homographies.shape[0]}"
+            )
+    return _bevflow.forecast(
+        labels,
+        steps=steps,
+        motion=motion,
+        ego_motion=homographies,
+        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
+        seed=_count(seed, "seed", 0),
+        threads=None if threads is None else _count(threads, "threads", 1),
+        model=model,
+    )

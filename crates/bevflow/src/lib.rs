@@ -1,15 +1,35 @@
-//! Coarse BEV-flow forecasting (FSF-Net, Appendix A). Placeholder skeleton.
+//! Coarse BEV-flow forecasting (FSF-Net, Appendix A): height maps of label volumes, robust
+//! homographies between consecutive height maps, nearest-neighbour column warping.
+//!
+//! Volumes are `u8` labels laid out `(N, X, Y, Z)` (columns contiguous along `z`), label 17
+//! is free. A homography maps a pixel `(u, v, 1)` of one frame to the next, `u` being the
+//! axis-1 index and `v` the axis-0 index, as OpenCV does for an image whose rows are axis 0.
+
+pub mod dlt;
+pub mod error;
+pub mod estimate;
+pub mod features;
+pub mod forecast;
+pub mod grid;
+pub mod heightmap;
+pub mod homography;
+pub mod image;
+pub mod matching;
+pub mod ransac;
+pub mod refine;
+pub mod warp;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use error::{InputError, Result};
+pub use estimate::{estimate_homography, EstimateParams};
+pub use forecast::{forecast, ForecastParams, Motion};
+pub use grid::Grid;
+pub use heightmap::height_maps;
+pub use homography::Homography;
+pub use ransac::{find_homography, Fit, RansacParams};
+pub use warp::{flow, warp};
 
 /// Label of a free voxel.
 pub const FREE: u8 = 17;
-
-#[cfg(feature = "python")]
-mod python {
-    use pyo3::prelude::*;
-
-    #[pymodule]
-    fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
-        m.add("FREE", super::FREE)?;
-        Ok(())
-    }
-}

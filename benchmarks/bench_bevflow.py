@@ -1,0 +1,246 @@
+"""BEV-flow engine vs the OpenCV + NumPy pipeline a user would write instead.
+
+Both forecast 4 future frames from the last two of 4 history frames, on the same synthetic
+drives with known ego motion (flat ground, static boxes of varied heights, moving cars):
+
+- engine: ``fsfnet.bevflow.forecast(history, threads=1)``;
+- OpenCV: NumPy height maps, ORB on the height maps (scaled to 0..255), brute-force Hamming
+  matching with cross-check, ``cv2.findHomography(..., cv2.RANSAC, 3.0)``, then
+  ``cv2.warpPerspective`` (nearest, border 17) of the last frame by ``H^k``, 4 slices a call.
+
+Printed: ms per 4-step forecast (median of interleaved runs, one thread each), their ratio,
+the homography error of each (mean distance over the grid to the true motion, in cells) and
+the engine's batch throughput on 1 and 2 threads.
+
+    python benchmarks/bench_bevflow.py [--sequences 12] [--synth 4] [--repeats 5]
+
+The drives are a box world made here and, when ``--synth`` > 0, scenes of the project's
+synthetic town (``fsfnet.data.synth``: hills, rough ground, noise, traffic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from fsfnet import bevflow
+from fsfnet.geometry import homography_from_motion, yaw_pose
+
+FREE = 17
+VOXEL = 0.4
+SHAPE = (200, 200, 16)
+
+
+# --- synthetic drives --------------------------------------------------------------------
+
+
+def _render(static: np.ndarray, cars: np.ndarray, t: float, pose: np.ndarray) -> np.ndarray:
+    """Frame at time `t` seen from `pose`: ground, static boxes and cars moving straight."""
+    rows, cols, levels = SHAPE
+    xs = -rows * VOXEL / 2 + VOXEL * (np.arange(rows) + 0.5)
+    ys = -cols * VOXEL / 2 + VOXEL * (np.arange(cols) + 0.5)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    world = (pose @ np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size), np.ones(gx.size)]))[:2]
+    height = np.ones(rows * cols, np.int64)
+    label = np.full(rows * cols, 11, np.int64)
+    moved = cars.copy()
+    moved[:, 0] += t * cars[:, 7] * np.cos(cars[:, 4])
+    moved[:, 1] += t * cars[:, 7] * np.sin(cars[:, 4])
+    for cx, cy, half_length, half_width, yaw, top, cls, *_ in np.concatenate([static, moved]):
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = world[0] - cx, world[1] - cy
+        inside = (np.abs(c * dx + s * dy) < half_length) & (np.abs(-s * dx + c * dy) < half_width)
+        higher = inside & (top > height)
+        height[higher], label[higher] = int(top), int(cls)
+    vol = np.full((rows * cols, levels), FREE, np.uint8)
+    vol[:, 0] = 11
+    z = np.arange(levels)[None, :]
+    filled = (z >= 1) & (z < height[:, None])
+    vol[filled] = np.broadcast_to(label[:, None], filled.shape)[filled]
+    return vol.reshape(rows, cols, levels)
+
+
+def drive(rng: np.random.Generator, frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """`(T, X, Y, Z)` frames and the `(T - 1, 3, 3)` true grid homographies between them."""
+    n_static, n_cars = 45, 12
+    area = 90.0
+
+    def boxes(n: int, length: tuple[float, float], width: tuple[float, float]) -> np.ndarray:
+        return np.stack(
+            [
+                rng.uniform(-area, area, n),
+                rng.uniform(-area, area, n),
+                rng.uniform(*length, n),
+                rng.uniform(*width, n),
+                rng.uniform(-np.pi, np.pi, n),
+                rng.integers(2, SHAPE[2], n),
+                rng.choice([1, 15, 16], n),
+                np.zeros(n),
+            ],
+            axis=1,
+        )
+
+    static = boxes(n_static, (1.0, 8.0), (1.0, 5.0))
+    cars = boxes(n_cars, (2.0, 2.5), (0.9, 1.1))
+    cars[:, 5], cars[:, 6], cars[:, 7] = 4, 4, rng.uniform(0.0, 10.0, n_cars)  # car, speed
+    speed, yaw_rate = rng.uniform(2.0, 12.0), rng.uniform(-0.35, 0.35)
+    poses, x, y, yaw = [], 0.0, 0.0, 0.0
+    for _ in range(frames):
+        poses.append(yaw_pose(x, y, yaw))
+        yaw += 0.5 * yaw_rate
+        x, y = x + 0.5 * speed * np.cos(yaw), y + 0.5 * speed * np.sin(yaw)
+    e = np.stack(poses)
+    truth = np.stack(
+        [homography_from_motion(r, SHAPE, VOXEL) for r in np.linalg.inv(e[1:]) @ e[:-1]]
+    )
+    frames_ = np.stack([_render(static, cars, 0.5 * t, p) for t, p in enumerate(e)])
+    return frames_, truth
+
+
+# --- the OpenCV pipeline ------------------------------------------------------------------
+
+_ORB = cv2.ORB_create(nfeatures=500)
+_MATCHER = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+
+
+def numpy_height_map(vol: np.ndarray) -> np.ndarray:
+    occupied = vol != FREE
+    top = vol.shape[-1] - np.argmax(occupied[..., ::-1], axis=-1)
+    return np.where(occupied.any(axis=-1), top, 0).astype(np.uint8)
+
+
+def opencv_homography(vol0: np.ndarray, vol1: np.ndarray) -> np.ndarray:
+    scale = 255 // vol0.shape[-1]
+    h0, h1 = numpy_height_map(vol0) * scale, numpy_height_map(vol1) * scale
+    k0, d0 = _ORB.detectAndCompute(h0, None)
+    k1, d1 = _ORB.detectAndCompute(h1, None)
+    if d0 is None or d1 is None:
+        return np.eye(3)
+    matches = _MATCHER.match(d0, d1)
+    if len(matches) < 4:
+        return np.eye(3)
+    src = np.float32([k0[m.queryIdx].pt for m in matches])
+    dst = np.float32([k1[m.trainIdx].pt for m in matches])
+    h, _ = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+    return np.eye(3) if h is None else h
+
+
+def opencv_forecast(history: np.ndarray, steps: int = 4) -> np.ndarray:
+    h = opencv_homography(history[-2], history[-1])
+    last = history[-1]
+    rows, cols, levels = last.shape
+    out = np.empty((steps, *last.shape), np.uint8)
+    for k in range(steps):
+        hk = np.linalg.matrix_power(h, k + 1)
+        for g in range(0, levels, 4):
+            out[k, :, :, g : g + 4] = cv2.warpPerspective(
+                np.ascontiguousarray(last[:, :, g : g + 4]),
+                hk,
+                (cols, rows),
+                flags=cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=(FREE,) * 4,
+            ).reshape(rows, cols, -1)
+    return out
+
+
+# --- measures -----------------------------------------------------------------------------
+
+
+def grid_error(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance, in cells, between the images of every grid cell under a and b."""
+    v, u = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]]
+    p = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    pa, pb = a @ p, b @ p
+    return float(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).mean())
+
+
+def median_ms(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def summary(errors: list[float]) -> str:
+    e = np.asarray(errors)
+    return f"mean {e.mean():6.3f}  median {np.median(e):6.3f}  max {e.max():7.3f}"
+
+
+def synth_drives(count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Scenes of the synthetic world (`fsfnet.data.synth`) and their true homographies."""
+    from fsfnet.data.synth import SynthConfig, make_scene
+
+    out = []
+    for i in range(count):
+        scene = make_scene(np.random.default_rng(seed + i), 4, SynthConfig(grid=SHAPE))
+        e = scene.poses
+        rel = np.linalg.inv(e[1:]) @ e[:-1]
+        truth = np.stack([homography_from_motion(r, SHAPE, VOXEL) for r in rel])
+        out.append((scene.semantics, truth))
+    return out
+
+
+def compare(name: str, drives: list[tuple[np.ndarray, np.ndarray]], repeats: int) -> None:
+    """Times both pipelines (interleaved, one thread each) and prints their errors."""
+    engine_ms, opencv_ms = [], []
+    errors: dict[str, list[float]] = {"engine": [], "engine, homography model": [], "opencv": []}
+    for frames, truth in drives:
+        history = frames[:4]
+        bevflow.forecast(history, threads=1)  # warm-up
+        opencv_forecast(history)
+        for _ in range(repeats):  # interleaved, so both see the same machine load
+            engine_ms.append(median_ms(lambda h=history: bevflow.forecast(h, threads=1), 1))
+            opencv_ms.append(median_ms(lambda h=history: opencv_forecast(h), 1))
+        maps = bevflow.height_map(history[-2:])
+        h_engine, _ = bevflow.estimate_homography(maps[0], maps[1])
+        h_paper, _ = bevflow.estimate_homography(maps[0], maps[1], model="homography")
+        errors["engine"].append(grid_error(h_engine, truth[2]))
+        errors["engine, homography model"].append(grid_error(h_paper, truth[2]))
+        h_cv = opencv_homography(history[-2], history[-1])
+        errors["opencv"].append(grid_error(h_cv, truth[2]))
+
+    engine, opencv = float(np.median(engine_ms)), float(np.median(opencv_ms))
+    print(f"{name}: {len(drives)} drives, 4 history frames of {SHAPE}, 4-step forecast")
+    print(f"  engine  {engine:7.2f} ms per forecast (one thread)")
+    print(f"  opencv  {opencv:7.2f} ms per forecast (one thread)")
+    print(f"  ratio   {opencv / engine:7.1f}x faster")
+    print("  homography error vs the true ego motion (mean over the grid, cells):")
+    for label, values in errors.items():
+        print(f"    {label:<26} {summary(values)}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequences", type=int, default=12, help="box-world drives")
+    parser.add_argument("--synth", type=int, default=4, help="fsfnet.data.synth scenes (0: none)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(args.seed)
+    drives = [drive(rng) for _ in range(args.sequences)]
+    compare("box world", drives, args.repeats)
+    if args.synth > 0:
+        compare("synthetic town", synth_drives(args.synth, args.seed), args.repeats)
+
+    histories = np.stack([frames[:4] for frames, _ in drives])  # (B, 4, X, Y, Z)
+    print(f"batch throughput ({len(histories)} box-world drives in one call):")
+    base = None
+    for threads in (1, 2):
+        bevflow.forecast(histories, threads=threads)
+        ms = median_ms(lambda t=threads: bevflow.forecast(histories, threads=t), args.repeats)
+        rate = 1e3 * len(histories) / ms
+        base = base or rate
+        print(f"  {threads} thread(s): {rate:7.1f} sequences/s  ({rate / base:.2f}x)")
+
+
+if __name__ == "__main__":
+    main()

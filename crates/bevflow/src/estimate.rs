@@ -1,0 +1,254 @@
+//! Homography between two height maps: tracked corners, then RANSAC; the identity with
+//! ratio 0 when the maps carry too little structure or the fit is implausible for ego motion.
+
+use crate::dlt::Point;
+use crate::error::{InputError, Result};
+use crate::homography::{apply, Homography};
+use crate::matching::{Correspondence, MapPair, TrackParams};
+use crate::ransac::{find_homography, RansacParams};
+
+/// Options of [`estimate_homography`].
+#[derive(Debug, Clone, Copy)]
+pub struct EstimateParams {
+    pub ransac: RansacParams,
+    pub track: TrackParams,
+    /// Fewest inliers accepted.
+    pub min_inliers: usize,
+    /// Re-track every corner from the first fit and fit again (sharper, fewer lost tracks).
+    pub guided_pass: bool,
+    /// Final model: the rotation + translation closest to the RANSAC inliers (default: ego
+    /// motion is rigid on a BEV grid) or the general homography of the paper.
+    pub rigid: bool,
+}
+
+impl Default for EstimateParams {
+    fn default() -> Self {
+        Self {
+            ransac: RansacParams {
+                threshold: 1.0,
+                ..RansacParams::default()
+            },
+            track: TrackParams::default(),
+            min_inliers: 8,
+            guided_pass: true,
+            rigid: true,
+        }
+    }
+}
+
+/// Homography from height map `h0` to `h1` (`rows x cols`) and its inlier ratio.
+pub fn estimate_homography(
+    h0: &[u8],
+    h1: &[u8],
+    rows: usize,
+    cols: usize,
+    params: &EstimateParams,
+) -> Result<(Homography, f64)> {
+    if rows == 0 || cols == 0 || h0.len() != rows * cols {
+        return Err(InputError::new(
+            "h0",
+            format!("expected a non-empty ({rows}, {cols}) height map"),
+        ));
+    }
+    if h1.len() != h0.len() {
+        return Err(InputError::new(
+            "h1",
+            format!("expected the shape of h0, ({rows}, {cols})"),
+        ));
+    }
+    let pair = MapPair::new(h0, h1, rows, cols, &params.track);
+    let none = (Homography::identity(), 0.0);
+    // the strongest corners first; all of them when those are not enough
+    let all = TrackParams {
+        first_pass: usize::MAX,
+        ..params.track
+    };
+    let first = match fit(&pair.correspondences(&params.track, None), params)? {
+        Some(found) => Some(found),
+        None => fit(&pair.correspondences(&all, None), params)?,
+    };
+    let Some((mut h, mut ratio)) = first else {
+        return Ok(none);
+    };
+    if params.guided_pass {
+        if let Some(better) = fit(&pair.correspondences(&params.track, Some(&h)), params)? {
+            (h, ratio) = better;
+        }
+    }
+    if !plausible(&h, rows, cols) {
+        return Ok(none);
+    }
+    Ok((h, ratio))
+}
+
+/// RANSAC on the correspondences (then the rigid fit on the inliers when asked); `None`
+/// when too few inliers.
+fn fit(matches: &[Correspondence], params: &EstimateParams) -> Result<Option<(Homography, f64)>> {
+    if matches.len() < params.min_inliers.max(4) {
+        return Ok(None);
+    }
+    let src: Vec<Point> = matches.iter().map(|m| m.src).collect();
+    let dst: Vec<Point> = matches.iter().map(|m| m.dst).collect();
+    let Some(found) = find_homography(&src, &dst, &params.ransac)? else {
+        return Ok(None);
+    };
+    let count = found.count();
+    if count < params.min_inliers {
+        return Ok(None);
+    }
+    let h = if params.rigid {
+        let pick = |points: &[Point]| -> Vec<Point> {
+            points
+                .iter()
+                .zip(&found.inliers)
+                .filter(|(_, &m)| m)
+                .map(|(p, _)| *p)
+                .collect()
+        };
+        rigid_fit(&pick(&src), &pick(&dst)).unwrap_or(found.h)
+    } else {
+        found.h
+    };
+    Ok(Some((h, count as f64 / matches.len() as f64)))
+}
+
+/// Least-squares rotation + translation from `src` to `dst` (2-D Procrustes).
+pub fn rigid_fit(src: &[Point], dst: &[Point]) -> Option<Homography> {
+    let n = src.len() as f64;
+    if src.len() < 2 || src.len() != dst.len() {
+        return None;
+    }
+    let mean = |p: &[Point]| {
+        p.iter()
+            .fold([0.0, 0.0], |a, q| [a[0] + q[0] / n, a[1] + q[1] / n])
+    };
+    let (cs, cd) = (mean(src), mean(dst));
+    let (mut sxx, mut sxy) = (0.0, 0.0);
+    for (p, q) in src.iter().zip(dst) {
+        let (a, b) = ([p[0] - cs[0], p[1] - cs[1]], [q[0] - cd[0], q[1] - cd[1]]);
+        sxx += a[0] * b[0] + a[1] * b[1];
+        sxy += a[0] * b[1] - a[1] * b[0];
+    }
+    if sxx.abs() + sxy.abs() < 1e-12 {
+        return None;
+    }
+    let angle = sxy.atan2(sxx);
+    let (s, c) = angle.sin_cos();
+    let t = [
+        cd[0] - (c * cs[0] - s * cs[1]),
+        cd[1] - (s * cs[0] + c * cs[1]),
+    ];
+    Some(Homography::new(c, -s, t[0], s, c, t[1], 0.0, 0.0, 1.0))
+}
+
+/// Whether `h` looks like the motion of a ground vehicle between two frames: nearly
+/// rigid (singular values of the linear part near 1), small perspective, the grid centre
+/// staying within one grid side.
+pub fn plausible(h: &Homography, rows: usize, cols: usize) -> bool {
+    let side = rows.max(cols) as f64;
+    let linear = h.fixed_view::<2, 2>(0, 0).into_owned();
+    let sv = linear.singular_values();
+    let (smax, smin) = (sv.max(), sv.min());
+    let perspective = (h[(2, 0)].abs() + h[(2, 1)].abs()) * side;
+    let (cu, cv) = ((cols as f64 - 1.0) / 2.0, (rows as f64 - 1.0) / 2.0);
+    let moved = apply(h, cu, cv).map(|(u, v)| (u - cu).hypot(v - cv));
+    h.iter().all(|x| x.is_finite())
+        && smin > 0.75
+        && smax < 1.33
+        && perspective < 0.1
+        && moved.is_some_and(|d| d < side)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::homography::mean_grid_error;
+
+    /// A 96 x 96 map with boxes, and the same scene rotated by `angle` about the centre and
+    /// shifted by `(du, dv)` cells, resampled by nearest neighbour.
+    fn scene(angle: f64, du: f64, dv: f64) -> (Vec<u8>, Vec<u8>, Homography) {
+        let n = 96usize;
+        let c = (n as f64 - 1.0) / 2.0;
+        let height = |u: f64, v: f64| -> u8 {
+            let specs = [
+                (10., 12., 8., 14., 7u8),
+                (50., 20., 10., 6., 4),
+                (30., 60., 12., 9., 12),
+                (70., 70., 7., 15., 9),
+                (20., 40., 5., 5., 5),
+                (60., 45., 9., 9., 14),
+            ];
+            for (v0, u0, dv, du, h) in specs {
+                if v >= v0 && v < v0 + dv && u >= u0 && u < u0 + du {
+                    return h;
+                }
+            }
+            1
+        };
+        let (s, co) = angle.sin_cos();
+        // forward map: p' = R (p - c) + c + t
+        let h = Homography::new(
+            co,
+            -s,
+            c - co * c + s * c + du,
+            s,
+            co,
+            c - s * c - co * c + dv,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let inv = h.try_inverse().unwrap();
+        let mut a = vec![0u8; n * n];
+        let mut b = vec![0u8; n * n];
+        for v in 0..n {
+            for u in 0..n {
+                a[v * n + u] = height(u as f64, v as f64);
+                let (us, vs) = apply(&inv, u as f64, v as f64).unwrap();
+                b[v * n + u] = height(us.round(), vs.round());
+            }
+        }
+        (a, b, h)
+    }
+
+    #[test]
+    fn recovers_rotation_and_translation() {
+        let (a, b, truth) = scene(0.06, 3.0, -2.0);
+        let (h, ratio) = estimate_homography(&a, &b, 96, 96, &EstimateParams::default()).unwrap();
+        let err = mean_grid_error(&h, &truth, 96, 96);
+        assert!(err < 0.5, "mean grid error {err}, ratio {ratio}, h {h}");
+        assert!(ratio > 0.3);
+    }
+
+    #[test]
+    fn rigid_fit_recovers_a_rotation() {
+        let (s, c) = 0.2f64.sin_cos();
+        let truth = Homography::new(c, -s, 3.0, s, c, -1.0, 0.0, 0.0, 1.0);
+        let src: Vec<Point> = (0..10).map(|i| [i as f64 * 7.0, (i * i) as f64]).collect();
+        let dst: Vec<Point> = src
+            .iter()
+            .map(|p| apply(&truth, p[0], p[1]).map(|(u, v)| [u, v]).unwrap())
+            .collect();
+        let h = rigid_fit(&src, &dst).unwrap();
+        assert!((h - truth).abs().max() < 1e-9);
+    }
+
+    #[test]
+    fn flat_maps_give_identity_and_zero() {
+        let flat = vec![1u8; 64 * 64];
+        let (h, ratio) =
+            estimate_homography(&flat, &flat, 64, 64, &EstimateParams::default()).unwrap();
+        assert_eq!(h, Homography::identity());
+        assert_eq!(ratio, 0.0);
+    }
+
+    #[test]
+    fn implausible_motions_are_refused() {
+        assert!(plausible(&Homography::identity(), 50, 50));
+        let zoom = Homography::new(2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 1.0);
+        assert!(!plausible(&zoom, 50, 50));
+        let far = Homography::new(1.0, 0.0, 80.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
+        assert!(!plausible(&far, 50, 50));
+    }
+}

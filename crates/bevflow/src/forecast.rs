@@ -1,0 +1,326 @@
+//! The coarse forecast: the last history frame warped by `H^k`, k = 1..steps, batched over
+//! sequences with rayon. `H` comes from the last pair (the paper), from a robust constant
+//! motion over all pairs, or from known future ego motion.
+
+use rayon::prelude::*;
+
+use crate::error::{InputError, Result};
+use crate::estimate::{estimate_homography, EstimateParams};
+use crate::grid::{check_labels, Grid};
+use crate::heightmap::height_map_unchecked;
+use crate::homography::{check_finite, inverse_unscaled, Homography};
+use crate::warp::warp_frame;
+
+/// Where the motion of the forecast comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Motion {
+    /// The homography between the last two frames (FSF-Net, Appendix A).
+    LastPair,
+    /// One rigid motion, the median of the rigid parts of every consecutive pair.
+    ConstantVelocity,
+}
+
+/// Options of [`forecast`].
+#[derive(Debug, Clone, Copy)]
+pub struct ForecastParams {
+    pub steps: usize,
+    pub motion: Motion,
+    pub estimate: EstimateParams,
+}
+
+impl Default for ForecastParams {
+    fn default() -> Self {
+        Self {
+            steps: 4,
+            motion: Motion::LastPair,
+            estimate: EstimateParams::default(),
+        }
+    }
+}
+
+/// Forecasts `(B, steps, X, Y, Z)` from a history `(B, T, X, Y, Z)`. `ego`, when given, holds
+/// `B * steps` homographies (sequence-major), step k mapping frame `T - 1 + k - 1` to
+/// `T - 1 + k`; the estimate is then skipped and one history frame is enough.
+pub fn forecast(
+    history: &[u8],
+    batch: usize,
+    frames: usize,
+    grid: Grid,
+    params: &ForecastParams,
+    ego: Option<&[Homography]>,
+) -> Result<Vec<u8>> {
+    check_forecast_input(history, batch, frames, grid, params, ego)?;
+    let steps = params.steps;
+    let seq_in = frames * grid.voxels();
+    let seq_out = steps * grid.voxels();
+    let mut out = vec![0u8; batch * seq_out];
+    out.par_chunks_mut(seq_out)
+        .zip(history.par_chunks(seq_in))
+        .enumerate()
+        .try_for_each(|(b, (dst, seq))| {
+            let per_step = match ego {
+                Some(all) => cumulative(&all[b * steps..(b + 1) * steps]),
+                None => powers(&estimate_motion(seq, frames, grid, params)?, steps),
+            };
+            let last = &seq[(frames - 1) * grid.voxels()..];
+            for (frame, g) in dst.chunks_exact_mut(grid.voxels()).zip(&per_step) {
+                let inv = inverse_unscaled("ego_motion", g)?;
+                warp_frame(last, grid, &inv, frame);
+            }
+            Ok(())
+        })?;
+    Ok(out)
+}
+
+fn check_forecast_input(
+    history: &[u8],
+    batch: usize,
+    frames: usize,
+    grid: Grid,
+    params: &ForecastParams,
+    ego: Option<&[Homography]>,
+) -> Result<()> {
+    if params.steps == 0 {
+        return Err(InputError::new("steps", "expected an integer >= 1, got 0"));
+    }
+    let needed = if ego.is_some() { 1 } else { 2 };
+    if frames < needed {
+        return Err(InputError::new(
+            "history",
+            format!("expected at least {needed} frames (T) in (T, X, Y, Z), got {frames}"),
+        ));
+    }
+    if history.len() != batch * frames * grid.voxels() {
+        return Err(InputError::new(
+            "history",
+            "expected (B, T, X, Y, Z) voxels",
+        ));
+    }
+    if let Some(all) = ego {
+        if all.len() != batch * params.steps {
+            return Err(InputError::new(
+                "ego_motion",
+                format!(
+                    "expected {} homographies (one per step), got {}",
+                    params.steps,
+                    all.len() / batch.max(1)
+                ),
+            ));
+        }
+        for h in all {
+            check_finite("ego_motion", h)?;
+        }
+    }
+    check_labels("history", history)
+}
+
+/// The per-step homography of one sequence `(T, X, Y, Z)` (labels already validated).
+pub fn estimate_motion(
+    seq: &[u8],
+    frames: usize,
+    grid: Grid,
+    params: &ForecastParams,
+) -> Result<Homography> {
+    let frame = |t: usize| &seq[t * grid.voxels()..(t + 1) * grid.voxels()];
+    let estimate = |t: usize| -> Result<(Homography, f64)> {
+        let h0 = height_map_unchecked(frame(t), grid);
+        let h1 = height_map_unchecked(frame(t + 1), grid);
+        estimate_homography(&h0, &h1, grid.x, grid.y, &params.estimate)
+    };
+    match params.motion {
+        Motion::LastPair => Ok(estimate(frames - 2)?.0),
+        Motion::ConstantVelocity => {
+            let pairs = (0..frames - 1).map(estimate).collect::<Result<Vec<_>>>()?;
+            let rigid: Vec<[f64; 3]> = pairs
+                .iter()
+                .filter(|(_, ratio)| *ratio > 0.0)
+                .map(|(h, _)| rigid_parameters(h, grid))
+                .collect();
+            if rigid.is_empty() {
+                return Ok(Homography::identity());
+            }
+            let median = [0, 1, 2].map(|k| median(rigid.iter().map(|p| p[k]).collect()));
+            Ok(rigid_homography(median, grid))
+        }
+    }
+}
+
+/// `[H, H^2, ..., H^steps]`.
+fn powers(h: &Homography, steps: usize) -> Vec<Homography> {
+    let mut out = Vec::with_capacity(steps);
+    let mut g = Homography::identity();
+    for _ in 0..steps {
+        g = h * g;
+        g /= g[(2, 2)];
+        out.push(g);
+    }
+    out
+}
+
+/// `[H1, H2 H1, ..., Hn ... H1]`.
+fn cumulative(hs: &[Homography]) -> Vec<Homography> {
+    let mut g = Homography::identity();
+    hs.iter()
+        .map(|h| {
+            g = h * g;
+            g
+        })
+        .collect()
+}
+
+/// Translation moving the grid centre to the origin.
+fn centring(grid: Grid) -> Homography {
+    let (cu, cv) = ((grid.y as f64 - 1.0) / 2.0, (grid.x as f64 - 1.0) / 2.0);
+    Homography::new(1.0, 0.0, -cu, 0.0, 1.0, -cv, 0.0, 0.0, 1.0)
+}
+
+/// `(angle, du, dv)` of the rotation-translation closest to `h`, about the grid centre.
+pub fn rigid_parameters(h: &Homography, grid: Grid) -> [f64; 3] {
+    let c = centring(grid);
+    let c_inv = c.try_inverse().unwrap_or_else(Homography::identity);
+    let hc = c * h * c_inv;
+    let hc = hc / hc[(2, 2)];
+    let angle = (hc[(1, 0)] - hc[(0, 1)]).atan2(hc[(0, 0)] + hc[(1, 1)]);
+    [angle, hc[(0, 2)], hc[(1, 2)]]
+}
+
+/// The homography of a rotation by `angle` about the grid centre followed by `(du, dv)`.
+pub fn rigid_homography([angle, du, dv]: [f64; 3], grid: Grid) -> Homography {
+    let c = centring(grid);
+    let c_inv = c.try_inverse().unwrap_or_else(Homography::identity);
+    let (s, co) = angle.sin_cos();
+    let hc = Homography::new(co, -s, du, s, co, dv, 0.0, 0.0, 1.0);
+    c_inv * hc * c
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::FREE;
+
+    fn grid() -> Grid {
+        Grid::new("history", 48, 40, 4).unwrap()
+    }
+
+    /// A frame with boxes shifted by `shift` cells along u (axis 1).
+    fn frame(shift: usize) -> Vec<u8> {
+        let g = grid();
+        let mut vol = vec![FREE; g.voxels()];
+        for x in 0..g.x {
+            for y in 0..g.y {
+                let column = &mut vol[(x * g.y + y) * g.z..][..g.z];
+                column[0] = 11;
+                let yy = y as isize - shift as isize;
+                let boxes = [
+                    (6, 5, 8, 6, 3usize),
+                    (25, 14, 6, 9, 2),
+                    (12, 24, 10, 5, 4),
+                    (34, 4, 5, 5, 3),
+                ];
+                for (x0, y0, dx, dy, h) in boxes {
+                    if x >= x0 && x < x0 + dx && yy >= y0 as isize && yy < (y0 + dy) as isize {
+                        column[..h].fill(15);
+                    }
+                }
+            }
+        }
+        vol
+    }
+
+    #[test]
+    fn forecast_continues_a_constant_shift() {
+        let g = grid();
+        let history: Vec<u8> = [0, 1, 2, 3].iter().flat_map(|&s| frame(s)).collect();
+        let params = ForecastParams {
+            steps: 2,
+            ..ForecastParams::default()
+        };
+        let out = forecast(&history, 1, 4, g, &params, None).unwrap();
+        let expected: Vec<u8> = [4, 5].iter().flat_map(|&s| frame(s)).collect();
+        // compare away from the border that enters the view (columns y < 5 become free)
+        let mut wrong = 0;
+        for (i, (a, b)) in out.iter().zip(&expected).enumerate() {
+            let y = (i / g.z) % g.y;
+            if y >= 6 && a != b {
+                wrong += 1;
+            }
+        }
+        assert!(wrong == 0, "{wrong} voxels differ");
+    }
+
+    #[test]
+    fn constant_velocity_agrees_on_a_clean_sequence() {
+        let g = grid();
+        let history: Vec<u8> = [0, 1, 2, 3].iter().flat_map(|&s| frame(s)).collect();
+        let cv = ForecastParams {
+            motion: Motion::ConstantVelocity,
+            ..ForecastParams::default()
+        };
+        let h = estimate_motion(&history, 4, g, &cv).unwrap();
+        let shift = Homography::new(1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
+        assert!((h - shift).abs().max() < 0.05, "{h}");
+    }
+
+    #[test]
+    fn ego_motion_replaces_the_estimate() {
+        let g = grid();
+        let history: Vec<u8> = frame(0);
+        let shift = Homography::new(1.0, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
+        let params = ForecastParams {
+            steps: 2,
+            ..ForecastParams::default()
+        };
+        let out = forecast(&history, 1, 1, g, &params, Some(&[shift, shift])).unwrap();
+        let second = &out[g.voxels()..];
+        let expected = frame(4);
+        for x in 0..g.x {
+            for y in 4..g.y {
+                let i = (x * g.y + y) * g.z;
+                assert_eq!(second[i..i + g.z], expected[i..i + g.z]);
+            }
+        }
+    }
+
+    #[test]
+    fn rigid_parameters_round_trip() {
+        let g = grid();
+        let p = [0.1, 2.5, -1.0];
+        let back = rigid_parameters(&rigid_homography(p, g), g);
+        assert!(p.iter().zip(back).all(|(a, b)| (a - b).abs() < 1e-12));
+    }
+
+    #[test]
+    fn bad_input_is_named() {
+        let g = grid();
+        let one = frame(0);
+        let p = ForecastParams::default();
+        assert_eq!(
+            forecast(&one, 1, 1, g, &p, None).unwrap_err().argument,
+            "history"
+        );
+        let two: Vec<u8> = [0, 1].iter().flat_map(|&s| frame(s)).collect();
+        let zero = ForecastParams { steps: 0, ..p };
+        assert_eq!(
+            forecast(&two, 1, 2, g, &zero, None).unwrap_err().argument,
+            "steps"
+        );
+        let ego = [Homography::identity()];
+        assert_eq!(
+            forecast(&two, 1, 2, g, &p, Some(&ego))
+                .unwrap_err()
+                .argument,
+            "ego_motion"
+        );
+    }
+}

@@ -1,0 +1,101 @@
+//! Height maps: 1 + index of the highest non-free voxel of each column, 0 for empty columns.
+
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::grid::{check_labels, frame_count, Grid};
+use crate::FREE;
+
+/// Height of one column (`z` contiguous values): scans 16-byte blocks from the top, the
+/// highest set bit of `block ^ FREE...` naming the highest non-free voxel.
+#[inline]
+pub fn column_height(column: &[u8]) -> u8 {
+    const ALL_FREE: u128 = u128::from_le_bytes([FREE; 16]);
+    if let Ok(block) = <[u8; 16]>::try_from(column) {
+        let occupied = u128::from_le_bytes(block) ^ ALL_FREE;
+        return if occupied == 0 {
+            0
+        } else {
+            ((127 - occupied.leading_zeros()) / 8 + 1) as u8
+        };
+    }
+    let mut end = column.len();
+    while end > 0 {
+        let start = end.saturating_sub(16);
+        let mut block = [FREE; 16];
+        block[..end - start].copy_from_slice(&column[start..end]);
+        let occupied = u128::from_le_bytes(block) ^ ALL_FREE;
+        if occupied != 0 {
+            let top = (127 - occupied.leading_zeros()) / 8;
+            // Grid::new caps Z at 255, so the height always fits.
+            return (start + top as usize + 1) as u8;
+        }
+        end = start;
+    }
+    0
+}
+
+/// Height map `(X, Y)` of one frame whose labels are already validated.
+pub fn height_map_unchecked(vol: &[u8], grid: Grid) -> Vec<u8> {
+    if grid.z == 16 {
+        let (columns, _) = vol.as_chunks::<16>();
+        return columns.iter().map(|c| column_height(c)).collect();
+    }
+    vol.chunks_exact(grid.z).map(column_height).collect()
+}
+
+/// Height maps of a batch of frames `(N, X, Y, Z)` -> `(N, X, Y)`, frames in parallel.
+pub fn height_maps(vols: &[u8], grid: Grid) -> Result<Vec<u8>> {
+    let frames = frame_count("vol", vols, grid)?;
+    check_labels("vol", vols)?;
+    let mut out = vec![0u8; frames * grid.cells()];
+    out.par_chunks_mut(grid.cells().max(1))
+        .zip(vols.par_chunks(grid.voxels().max(1)))
+        .for_each(|(map, vol)| map.copy_from_slice(&height_map_unchecked(vol, grid)));
+    Ok(out)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hand_made_columns() {
+        let f = FREE;
+        // A 1 x 4 x 3 frame: empty, ground only, floating roof over a gap, full column.
+        let vol = [f, f, f, 11, f, f, f, f, 15, 4, 4, 4];
+        let grid = Grid::new("vol", 1, 4, 3).unwrap();
+        assert_eq!(height_maps(&vol, grid).unwrap(), vec![0, 1, 3, 3]);
+    }
+
+    #[test]
+    fn tall_columns_match_a_plain_scan() {
+        let f = FREE;
+        for z in [1usize, 5, 16, 17, 40] {
+            for top in 0..=z {
+                let mut column = vec![f; z];
+                if top > 0 {
+                    column[top - 1] = 3;
+                    column[0] = 11;
+                }
+                assert_eq!(column_height(&column) as usize, top, "z {z}");
+            }
+        }
+    }
+
+    #[test]
+    fn batch_of_two_frames() {
+        let f = FREE;
+        let vol = [0, f, f, f, 16, f];
+        let grid = Grid::new("vol", 1, 1, 3).unwrap();
+        assert_eq!(height_maps(&vol, grid).unwrap(), vec![1, 2]);
+    }
+
+    #[test]
+    fn rejects_bad_labels_and_sizes() {
+        let grid = Grid::new("vol", 1, 1, 2).unwrap();
+        assert!(height_maps(&[18, 0], grid).is_err());
+        assert!(height_maps(&[1, 0, 3], grid).is_err());
+    }
+}

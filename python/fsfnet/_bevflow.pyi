@@ -1,0 +1,68 @@
+"""The native BEV-flow engine (Rust, PyO3). Use :mod:`fsfnet.bevflow`, its documented wrapper.
+
+Every function releases the GIL while Rust runs, accepts arrays of any strides (non
+C-contiguous input is copied) and raises :class:`fsfnet.errors.InputError` naming the argument
+on bad input. Homographies map a pixel ``(u, v, 1)`` = (axis-1 index, axis-0 index) of one
+frame to the next.
+"""
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "FREE",
+    "estimate_homography",
+    "find_homography",
+    "flow",
+    "forecast",
+    "height_map",
+    "warp",
+]
+
+FREE: int
+"""Label of a free voxel (17)."""
+
+def height_map(vol: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """``(..., X, Y)``: 1 + index of the highest non-free voxel of each column, 0 if empty."""
+
+def warp(vol: NDArray[np.uint8], h: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """Every ``(X, Y, Z)`` frame of ``vol`` warped by ``h`` (nearest column, outside free)."""
+
+def flow(h: NDArray[np.float64], rows: int, cols: int) -> NDArray[np.float32]:
+    """``(rows, cols, 2)`` BEV flow ``H p - p``, channels ``(du, dv)``."""
+
+def find_homography(
+    src_pts: NDArray[np.float64],
+    dst_pts: NDArray[np.float64],
+    ransac_threshold: float = 3.0,
+    max_iters: int = 2000,
+    confidence: float = 0.995,
+    seed: int = 0,
+    refine: bool = True,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """RANSAC homography of ``(N, 2)`` correspondences and its inlier mask ``(N,)``."""
+
+def estimate_homography(
+    h0: NDArray[np.uint8],
+    h1: NDArray[np.uint8],
+    ransac_threshold: float = 1.0,
+    seed: int = 0,
+    model: str = "rigid",
+) -> tuple[NDArray[np.float64], float]:
+    """Homography from height map ``h0`` to ``h1`` and its inlier ratio (identity, 0.0 if none)."""
+
+def forecast(
+    history: NDArray[np.uint8],
+    steps: int = 4,
+    motion: str = "last-pair",
+    ego_motion: NDArray[np.float64] | None = None,
+    ransac_threshold: float = 1.0,
+    seed: int = 0,
+    threads: int | None = None,
+    model: str = "rigid",
+) -> NDArray[np.uint8]:
+    """``(steps, X, Y, Z)`` (or ``(B, steps, X, Y, Z)``) forecast of a ``(B?, T, X, Y, Z)`` history.
+
+    ``ego_motion``: ``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies, step k mapping frame
+    T-1+k-1 to T-1+k; when given, the motion is not estimated.
+    """

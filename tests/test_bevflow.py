@@ -1,0 +1,378 @@
+"""The BEV-flow engine against OpenCV, plain NumPy references and scenes of known motion."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from fsfnet import bevflow
+from fsfnet.errors import InputError
+from fsfnet.geometry import homography_from_motion, yaw_pose
+
+FREE = 17
+VOXEL = 0.4
+
+
+# --- references -------------------------------------------------------------------------
+
+
+def height_map_reference(vol: np.ndarray) -> np.ndarray:
+    """Plain loops: 1 + index of the highest non-free voxel, 0 for an empty column."""
+    out = np.zeros(vol.shape[:-1], np.uint8)
+    for index in np.ndindex(*vol.shape[:-1]):
+        column = vol[index]
+        occupied = np.nonzero(column != FREE)[0]
+        out[index] = occupied[-1] + 1 if len(occupied) else 0
+    return out
+
+
+def warp_reference(vol: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """cv2.warpPerspective, nearest neighbour, border 17, slice by slice."""
+    rows, cols, levels = vol.shape
+    slices = [
+        cv2.warpPerspective(
+            np.ascontiguousarray(vol[:, :, k]),
+            h,
+            (cols, rows),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=FREE,
+        )
+        for k in range(levels)
+    ]
+    return np.stack(slices, axis=-1)
+
+
+def grid_error(a: np.ndarray, b: np.ndarray, rows: int, cols: int) -> float:
+    """Mean distance, in cells, between the images of every grid cell under a and b."""
+    v, u = np.mgrid[0:rows, 0:cols]
+    p = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    pa, pb = a @ p, b @ p
+    return float(np.linalg.norm(pa[:2] / pa[2] - pb[:2] / pb[2], axis=0).mean())
+
+
+def random_labels(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    return rng.integers(0, 18, size=shape, dtype=np.uint8)
+
+
+# --- a synthetic driving scene ---------------------------------------------------------
+
+
+def render(boxes: np.ndarray, pose: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Frame seen from ego pose `pose`: flat ground (label 11) and oriented boxes."""
+    rows, cols, levels = shape
+    xs = -rows * VOXEL / 2 + VOXEL * (np.arange(rows) + 0.5)
+    ys = -cols * VOXEL / 2 + VOXEL * (np.arange(cols) + 0.5)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size), np.ones(gx.size)])
+    world = (pose @ points)[:2]
+    height = np.ones(rows * cols, np.int64)
+    label = np.full(rows * cols, 11, np.int64)
+    for cx, cy, half_length, half_width, yaw, top, cls in boxes:
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = world[0] - cx, world[1] - cy
+        inside = (np.abs(c * dx + s * dy) < half_length) & (np.abs(-s * dx + c * dy) < half_width)
+        higher = inside & (top > height)
+        height[higher], label[higher] = int(top), int(cls)
+    vol = np.full((rows * cols, levels), FREE, np.uint8)
+    vol[:, 0] = 11
+    filled = (np.arange(levels)[None, :] >= 1) & (np.arange(levels)[None, :] < height[:, None])
+    vol[filled] = np.broadcast_to(label[:, None], filled.shape)[filled]
+    return vol.reshape(rows, cols, levels)
+
+
+def drive(
+    seed: int, frames: int, shape: tuple[int, int, int] = (200, 200, 16)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames `(T, X, Y, Z)` of a drive through random boxes and the true grid homographies."""
+    rng = np.random.default_rng(seed)
+    extent = shape[0] * VOXEL
+    n = 60
+    boxes = np.stack(
+        [
+            rng.uniform(-extent, extent, n),
+            rng.uniform(-extent, extent, n),
+            rng.uniform(0.8, 6.0, n),
+            rng.uniform(0.8, 4.0, n),
+            rng.uniform(-np.pi, np.pi, n),
+            rng.integers(2, shape[2], n),
+            rng.choice([1, 4, 10, 15, 16], n),
+        ],
+        axis=1,
+    )
+    speed, yaw_rate = rng.uniform(3.0, 12.0), rng.uniform(-0.3, 0.3)
+    poses, x, y, yaw = [], 0.0, 0.0, 0.0
+    for _ in range(frames):
+        poses.append(yaw_pose(x, y, yaw))
+        yaw += 0.5 * yaw_rate
+        x, y = x + 0.5 * speed * np.cos(yaw), y + 0.5 * speed * np.sin(yaw)
+    e = np.stack(poses)
+    rel = np.linalg.inv(e[1:]) @ e[:-1]
+    truth = np.stack([homography_from_motion(r, shape, VOXEL) for r in rel])
+    return np.stack([render(boxes, p, shape) for p in e]), truth
+
+
+@pytest.fixture(scope="module")
+def drives() -> list[tuple[np.ndarray, np.ndarray]]:
+    return [drive(seed, frames=6) for seed in range(4)]
+
+
+# --- height maps and flow ----------------------------------------------------------------
+
+
+def test_height_map_matches_plain_loops() -> None:
+    rng = np.random.default_rng(0)
+    vol = np.where(rng.random((2, 7, 9, 5)) < 0.7, FREE, rng.integers(0, 17, (2, 7, 9, 5)))
+    vol = vol.astype(np.uint8)
+    np.testing.assert_array_equal(bevflow.height_map(vol), height_map_reference(vol))
+    np.testing.assert_array_equal(bevflow.height_map(vol[1]), height_map_reference(vol[1]))
+
+
+def test_height_map_of_hand_made_columns() -> None:
+    vol = np.full((1, 3, 4), FREE, np.uint8)
+    vol[0, 1, 0] = 11  # ground only
+    vol[0, 2, [0, 3]] = [11, 15]  # overhang over a gap
+    np.testing.assert_array_equal(bevflow.height_map(vol), [[0, 1, 4]])
+
+
+def test_non_contiguous_input_is_copied() -> None:
+    rng = np.random.default_rng(1)
+    vol = random_labels(rng, (12, 10, 6))
+    for view in (vol[::2], vol[:, ::-1], np.asfortranarray(vol), vol.transpose(1, 0, 2)):
+        np.testing.assert_array_equal(
+            bevflow.height_map(view), bevflow.height_map(np.ascontiguousarray(view))
+        )
+
+
+def test_flow_is_hp_minus_p() -> None:
+    h = np.array([[0.99, -0.05, 3.0], [0.05, 0.99, -2.0], [1e-4, 0.0, 1.0]])
+    f = bevflow.flow(h, (5, 7, 16))
+    assert f.shape == (5, 7, 2) and f.dtype == np.float32
+    for i in range(5):
+        for j in range(7):
+            q = h @ [j, i, 1.0]
+            np.testing.assert_allclose(f[i, j], [q[0] / q[2] - j, q[1] / q[2] - i], atol=1e-4)
+
+
+# --- RANSAC against OpenCV ---------------------------------------------------------------
+
+
+def test_find_homography_agrees_with_opencv() -> None:
+    rng = np.random.default_rng(2)
+    truth = np.array([[0.97, -0.2, 14.0], [0.21, 0.98, -6.0], [2e-4, -1e-4, 1.0]])
+    src = rng.uniform(0, 200, (120, 2))
+    projected = np.c_[src, np.ones(len(src))] @ truth.T
+    dst = projected[:, :2] / projected[:, 2:] + rng.normal(0, 0.3, (120, 2))
+    outliers = rng.random(120) < 0.4
+    dst[outliers] += rng.uniform(15, 60, (outliers.sum(), 2)) * rng.choice(
+        [-1, 1], (outliers.sum(), 2)
+    )
+
+    h, mask = bevflow.find_homography(src, dst, ransac_threshold=3.0)
+    h_cv, mask_cv = cv2.findHomography(
+        src.astype(np.float32), dst.astype(np.float32), cv2.RANSAC, 3.0
+    )
+
+    assert mask.dtype == bool and mask.shape == (120,)
+    np.testing.assert_array_equal(mask, mask_cv.ravel() == 1)
+    np.testing.assert_array_equal(mask, ~outliers)
+    assert h[2, 2] == pytest.approx(1.0)
+    for p in src[mask]:
+        a, b = h @ [*p, 1.0], h_cv @ [*p, 1.0]
+        assert np.linalg.norm(a[:2] / a[2] - b[:2] / b[2]) < 0.05
+
+
+def test_find_homography_is_deterministic_for_a_seed() -> None:
+    rng = np.random.default_rng(3)
+    src = rng.uniform(0, 100, (60, 2))
+    dst = src + np.array([4.0, -3.0])
+    dst[::2] = rng.uniform(0, 100, (30, 2))
+    first = bevflow.find_homography(src, dst, seed=7)
+    second = bevflow.find_homography(src, dst, seed=7)
+    np.testing.assert_array_equal(first[0], second[0])
+    np.testing.assert_array_equal(first[1], second[1])
+    np.testing.assert_allclose(first[0], [[1, 0, 4], [0, 1, -3], [0, 0, 1]], atol=1e-6)
+
+
+# --- warping against OpenCV --------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "h",
+    [
+        np.eye(3),
+        np.array([[1.0, 0.0, 3.0], [0.0, 1.0, -2.0], [0.0, 0.0, 1.0]]),
+        np.array([[0.9613, -0.2756, 9.31], [0.2756, 0.9613, -4.13], [0.0, 0.0, 1.0]]),
+        np.array([[1.02, 0.07, -3.3], [-0.05, 0.97, 5.9], [4e-4, -3e-4, 1.0]]),
+    ],
+)
+def test_warp_equals_opencv_slice_by_slice(h: np.ndarray) -> None:
+    # (matrices without exact k + 0.5 ties, where OpenCV versions round differently)
+    vol = random_labels(np.random.default_rng(4), (37, 45, 6))
+    np.testing.assert_array_equal(bevflow.warp(vol, h), warp_reference(vol, h))
+
+
+def test_warp_of_a_batch_warps_every_frame() -> None:
+    vols = random_labels(np.random.default_rng(5), (3, 20, 24, 16))
+    h = np.array([[0.99, -0.1, 2.5], [0.1, 0.99, 1.2], [0.0, 0.0, 1.0]])
+    out = bevflow.warp(vols, h)
+    for frame, warped in zip(vols, out, strict=True):
+        np.testing.assert_array_equal(warped, warp_reference(frame, h))
+
+
+# --- estimates on scenes of known ego motion --------------------------------------------
+
+
+def test_estimate_homography_recovers_the_ego_motion(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    for frames, truth in drives:
+        maps = bevflow.height_map(frames)
+        h, ratio = bevflow.estimate_homography(maps[-2], maps[-1])
+        assert grid_error(h, truth[-1], 200, 200) < 0.5
+        assert 0.3 < ratio <= 1.0
+
+
+def test_estimate_on_a_small_grid() -> None:
+    frames, truth = drive(11, frames=2, shape=(96, 96, 16))
+    maps = bevflow.height_map(frames)
+    h, _ = bevflow.estimate_homography(maps[0], maps[1])
+    assert grid_error(h, truth[0], 96, 96) < 0.5
+
+
+def test_flat_maps_give_identity_and_zero_ratio() -> None:
+    flat = np.ones((64, 64), np.uint8)
+    h, ratio = bevflow.estimate_homography(flat, flat)
+    np.testing.assert_array_equal(h, np.eye(3))
+    assert ratio == 0.0
+
+
+# --- forecasts ----------------------------------------------------------------------------
+
+
+def test_forecast_warps_the_last_frame_by_powers_of_the_estimate(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    frames, _ = drives[0]
+    history = frames[:4]
+    maps = bevflow.height_map(history)
+    h, _ = bevflow.estimate_homography(maps[2], maps[3])
+    out = bevflow.forecast(history, steps=3)
+    assert out.shape == (3, 200, 200, 16) and out.dtype == np.uint8
+    for k in range(3):
+        np.testing.assert_array_equal(
+            out[k], warp_reference(history[-1], np.linalg.matrix_power(h, k + 1))
+        )
+
+
+def test_forecast_beats_copying_the_last_frame(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    for frames, _ in drives:
+        out = bevflow.forecast(frames[:4], steps=2)
+        future = frames[4:6]
+        occupied = future != FREE
+        copy_hits = ((frames[3][None] == future) & occupied).sum()
+        forecast_hits = ((out == future) & occupied).sum()
+        assert forecast_hits > 1.2 * copy_hits
+
+
+def test_ego_motion_homographies_and_poses_give_the_same_forecast(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    frames, truth = drives[1]
+    history, future_h = frames[:4], truth[3:5]  # motions from frame 3 to 4 and 4 to 5
+    out = bevflow.forecast(history, steps=2, ego_motion=future_h)
+    np.testing.assert_array_equal(out[0], warp_reference(history[-1], future_h[0]))
+    np.testing.assert_array_equal(out[1], warp_reference(history[-1], future_h[1] @ future_h[0]))
+
+    rel = np.stack(
+        [np.linalg.inv(yaw_pose(2.0, 0.5, 0.05)), np.linalg.inv(yaw_pose(2.0, 0.0, 0.0))]
+    )
+    as_h = np.stack([homography_from_motion(r, (200, 200), VOXEL) for r in rel])
+    np.testing.assert_array_equal(
+        bevflow.forecast(history, steps=2, ego_motion=rel),
+        bevflow.forecast(history, steps=2, ego_motion=as_h),
+    )
+
+
+def test_batch_equals_one_by_one_and_threads_do_not_change_it(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    batch = np.stack([frames[:4] for frames, _ in drives])
+    one_by_one = np.stack([bevflow.forecast(seq) for seq in batch])
+    np.testing.assert_array_equal(bevflow.forecast(batch, threads=1), one_by_one)
+    np.testing.assert_array_equal(bevflow.forecast(batch, threads=2), one_by_one)
+    per_sequence = np.stack([truth[3:5] for _, truth in drives])  # (B, steps, 3, 3)
+    shared = bevflow.forecast(batch, steps=2, ego_motion=per_sequence[0])
+    separate = bevflow.forecast(batch, steps=2, ego_motion=per_sequence)
+    np.testing.assert_array_equal(shared[0], separate[0])
+    for seq, motions, out in zip(batch, per_sequence, separate, strict=True):
+        np.testing.assert_array_equal(out[0], warp_reference(seq[-1], motions[0]))
+
+
+def test_constant_velocity_survives_one_bad_pair(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    frames, _ = drives[2]
+    history = frames[:4].copy()
+    history[2] = FREE  # a lost frame: the last pair has nothing to match
+    future = frames[4]
+    occupied = future != FREE
+    last_pair = bevflow.forecast(history, steps=1)[0]
+    constant = bevflow.forecast(history, steps=1, motion="constant-velocity")[0]
+    assert ((constant == future) & occupied).sum() > 1.2 * ((last_pair == future) & occupied).sum()
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+VOL = np.full((8, 8, 4), FREE, np.uint8)
+HISTORY = np.full((3, 8, 8, 4), FREE, np.uint8)
+POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
+
+
+@pytest.mark.parametrize(
+    ("call", "argument"),
+    [
+        (lambda: bevflow.height_map(VOL[0]), "vol"),  # wrong ndim
+        (lambda: bevflow.height_map(VOL.astype(np.int64)), "vol"),  # wrong dtype
+        (lambda: bevflow.height_map(np.full((2, 2, 2), 18, np.uint8)), "vol"),  # label > 17
+        (lambda: bevflow.height_map(np.zeros((2, 0, 3), np.uint8)), "vol"),  # empty
+        (lambda: bevflow.warp(VOL, np.eye(2)), "H"),  # wrong size
+        (lambda: bevflow.warp(VOL, np.full((3, 3), np.nan)), "H"),  # NaN
+        (lambda: bevflow.warp(VOL, np.zeros((3, 3))), "H"),  # singular
+        (lambda: bevflow.flow(np.where(np.eye(3) > 0, np.inf, 0.0), (4, 4)), "H"),  # inf
+        (lambda: bevflow.flow(np.eye(3), (4,)), "shape"),
+        (lambda: bevflow.find_homography(POINTS[:3], POINTS[:3]), "src_pts"),  # < 4 points
+        (lambda: bevflow.find_homography(POINTS, POINTS[:5]), "dst_pts"),  # mismatched
+        (lambda: bevflow.find_homography(POINTS.ravel(), POINTS.ravel()), "src_pts"),
+        (lambda: bevflow.find_homography(POINTS, np.where(POINTS > 5, np.inf, POINTS)), "dst_pts"),
+        (lambda: bevflow.find_homography(POINTS, POINTS, ransac_threshold=0), "ransac_threshold"),
+        (lambda: bevflow.estimate_homography(VOL[..., 0], VOL[:4, :, 0]), "h1"),
+        (lambda: bevflow.estimate_homography(VOL, VOL), "h0"),
+        (lambda: bevflow.forecast(HISTORY[:1]), "history"),  # fewer than two frames
+        (lambda: bevflow.forecast(HISTORY[0]), "history"),  # wrong ndim
+        (lambda: bevflow.forecast(HISTORY.astype(np.float32)), "history"),
+        (lambda: bevflow.forecast(np.full((2, 8, 8, 4), 30, np.uint8)), "history"),
+        (lambda: bevflow.forecast(HISTORY, steps=0), "steps"),
+        (lambda: bevflow.forecast(HISTORY, steps=-2), "steps"),
+        (lambda: bevflow.forecast(HISTORY, motion="magic"), "motion"),  # type: ignore[arg-type]
+        (lambda: bevflow.forecast(HISTORY, model="affine"), "model"),  # type: ignore[arg-type]
+        (lambda: bevflow.forecast(HISTORY, steps=2, ego_motion=np.eye(3)[None]), "ego_motion"),
+        (
+            lambda: bevflow.forecast(HISTORY, steps=1, ego_motion=np.eye(3)[None] * np.nan),
+            "ego_motion",
+        ),
+        (lambda: bevflow.forecast(HISTORY, steps=1, ego_motion=np.zeros((1, 3, 3))), "ego_motion"),
+        (lambda: bevflow.forecast(HISTORY, threads=0), "threads"),
+    ],
+)
+def test_bad_input_raises_a_named_input_error(call, argument: str) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(InputError, match=rf"^{argument}: expected"):
+        call()
+
+
+def test_input_error_is_a_value_error() -> None:
+    with pytest.raises(ValueError, match="steps"):
+        bevflow.forecast(HISTORY, steps=0)
