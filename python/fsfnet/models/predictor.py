@@ -1,16 +1,191 @@
-"""Placeholder: the predictor lands with its issue."""
+"""U-Mamba future-token predictor (stage 2, paper Sec. 3.3) and the VQ-Mamba wrapper.
+
+Dimension letters: ``b`` batch, ``t`` history frames (``H``), ``f`` future frames (``F``),
+``k`` codes, ``e`` code-embedding width, ``c`` channels, ``h w`` token map.
+
+From the history frames' code maps to logits over the codebook for every future frame:
+code embeddings (initialised from the tokenizer's codebook), a causal temporal Mamba across
+the history frames at every position, the frames folded into channels, then a U-Net with
+``len(channels)`` scales (2x downsampling between scales) whose every scale mixes its token
+map with :class:`~fsfnet.models.mamba.Mamba2D` blocks (several scan orders), skip
+connections, and a 1x1 head to ``F * K`` logits.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fsfnet.errors import InputError
+from fsfnet.models.mamba import SCAN_ORDERS, Mamba2D, ResidualMamba
+from fsfnet.models.tokenizer import Tokenizer, TokenizerConfig
+
 
 @dataclass
 class PredictorConfig:
+    num_codes: int = 512  # must equal the tokenizer's codebook size
+    code_dim: int = 128  # embedding width; the tokenizer's code_dim to start from its codebook
+    history: int = 4  # input frames (paper: 4)
+    future: int = 4  # predicted frames (paper: 4)
+    # Widths of the U-Net scales (3 scales: 50, 25, 13 on the paper's 50 x 50 token map).
+    channels: tuple[int, ...] = (128, 256, 512)
+    blocks: int = 1  # Mamba2D blocks per scale on each side of the U
+    orders: tuple[str, ...] = SCAN_ORDERS  # 2D scan orders of every Mamba2D block
+    d_state: int = 16
+    temporal_mamba: bool = True  # temporal Mamba across the history frames per position
+    freeze_embeddings: bool = False  # keep the code embeddings at the tokenizer's codebook
+    scan_method: str = "auto"
+
     @classmethod
     def paper(cls) -> PredictorConfig:
         return cls()
 
     @classmethod
     def tiny(cls) -> PredictorConfig:
-        return cls()
+        """Matches ``TokenizerConfig.tiny()`` (512 x 32 codes); trains on a CPU in minutes."""
+        return cls(code_dim=32, channels=(32, 64, 64), orders=("row", "col_reverse"), d_state=8)
+
+
+class Predictor(nn.Module):
+    """History codes ``(b, H, h, w)`` -> logits ``(b, F, K, h, w)`` over the future codes."""
+
+    def __init__(self, cfg: PredictorConfig) -> None:
+        super().__init__()
+        if len(cfg.channels) < 1:
+            raise InputError("predictor channels must name at least one scale")
+        self.cfg = cfg
+        mamba_kwargs = {"d_state": cfg.d_state, "scan_method": cfg.scan_method}
+        self.embed = nn.Embedding(cfg.num_codes, cfg.code_dim)
+        self.embed.weight.requires_grad_(not cfg.freeze_embeddings)
+        self.temporal = (
+            ResidualMamba(cfg.code_dim, **mamba_kwargs) if cfg.temporal_mamba else nn.Identity()
+        )
+        ch = cfg.channels
+        self.stem = nn.Conv2d(cfg.history * cfg.code_dim, ch[0], 1)
+        self.down_blocks = nn.ModuleList(
+            nn.Sequential(*[Mamba2D(c, cfg.orders, **mamba_kwargs) for _ in range(cfg.blocks)])
+            for c in ch
+        )
+        self.downs = nn.ModuleList(
+            nn.Conv2d(ch[i], ch[i + 1], 3, stride=2, padding=1) for i in range(len(ch) - 1)
+        )
+        self.merges = nn.ModuleList(
+            nn.Conv2d(ch[i + 1] + ch[i], ch[i], 1) for i in range(len(ch) - 1)
+        )
+        self.up_blocks = nn.ModuleList(
+            nn.Sequential(*[Mamba2D(c, cfg.orders, **mamba_kwargs) for _ in range(cfg.blocks)])
+            for c in ch[:-1]
+        )
+        self.head_norm = nn.GroupNorm(1, ch[0])
+        self.head = nn.Conv2d(ch[0], cfg.future * cfg.num_codes, 1)
+
+    def init_embeddings(self, codebook: Tensor) -> None:
+        """Copy the tokenizer's codebook ``(K, code_dim)`` into the code embeddings."""
+        if tuple(codebook.shape) != tuple(self.embed.weight.shape):
+            raise InputError(
+                f"codebook must be {tuple(self.embed.weight.shape)}, got {tuple(codebook.shape)}"
+            )
+        with torch.no_grad():
+            self.embed.weight.copy_(codebook)
+
+    def forward(
+        self, history_codes: Tensor, future_codes: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Logits ``(b, F, K, h, w)``; with ``future_codes (b, F, h, w)`` the losses
+        ``"loss"`` (= ``"ce"``, cross-entropy) and ``"accuracy"`` (code accuracy, a log)."""
+        self._check_codes(history_codes, self.cfg.history, "history_codes")
+        batch, steps, h, w = history_codes.shape
+        emb = self.embed(history_codes)  # (b, t, h, w, e)
+        seqs = emb.permute(0, 2, 3, 1, 4).reshape(batch * h * w, steps, -1)  # (b h w, t, e)
+        seqs = self.temporal(seqs).reshape(batch, h, w, steps * self.cfg.code_dim)
+        x = self.stem(seqs.permute(0, 3, 1, 2))  # (b, c0, h, w)
+        skips = []
+        for i, block in enumerate(self.down_blocks):
+            x = block(x)
+            if i < len(self.downs):
+                skips.append(x)
+                x = self.downs[i](x)
+        for i in range(len(skips) - 1, -1, -1):
+            skip = skips[i]
+            x = F.interpolate(x, size=skip.shape[2:], mode="nearest")
+            x = self.up_blocks[i](self.merges[i](torch.cat([x, skip], 1)))
+        logits = self.head(F.silu(self.head_norm(x)))
+        logits = logits.reshape(batch, self.cfg.future, self.cfg.num_codes, h, w)
+        if future_codes is None:
+            return logits, {}
+        self._check_codes(future_codes, self.cfg.future, "future_codes")
+        ce = F.cross_entropy(logits.transpose(1, 2), future_codes)  # classes on dim 1
+        accuracy = (logits.argmax(2) == future_codes).float().mean()
+        return logits, {"loss": ce, "ce": ce.detach(), "accuracy": accuracy}
+
+    @torch.no_grad()
+    def predict(self, history_codes: Tensor) -> Tensor:
+        """Most likely future codes ``(b, F, h, w)`` int64."""
+        return self(history_codes)[0].argmax(2)
+
+    def _check_codes(self, codes: Tensor, frames: int, name: str) -> None:
+        if codes.ndim != 4 or codes.dtype != torch.int64 or codes.shape[1] != frames:
+            raise InputError(
+                f"{name} must be int64 (b, {frames}, h, w), got {codes.dtype} {tuple(codes.shape)}"
+            )
+        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.cfg.num_codes):
+            raise InputError(f"{name} must lie in [0, {self.cfg.num_codes})")
+
+
+class VQMamba(nn.Module):
+    """Tokenizer + predictor: the learned coarse forecaster ``P_VQ`` of the paper.
+
+    Targets: the tokenizer encodes ``history + future`` as one sequence; its temporal Mamba
+    is causal, so the first ``H`` codes equal those of the history alone (what the predictor
+    sees at test time) and the last ``F`` are the codes of the true future in context.
+    """
+
+    def __init__(self, tokenizer_cfg: TokenizerConfig, predictor_cfg: PredictorConfig) -> None:
+        super().__init__()
+        if (tokenizer_cfg.num_codes, tokenizer_cfg.code_dim) != (
+            predictor_cfg.num_codes,
+            predictor_cfg.code_dim,
+        ):
+            raise InputError(
+                "predictor num_codes/code_dim must match the tokenizer's, got "
+                f"{predictor_cfg.num_codes}/{predictor_cfg.code_dim} vs "
+                f"{tokenizer_cfg.num_codes}/{tokenizer_cfg.code_dim}"
+            )
+        self.tokenizer = Tokenizer(tokenizer_cfg)
+        self.predictor = Predictor(predictor_cfg)
+        self.sync_embeddings()
+
+    def sync_embeddings(self) -> None:
+        """Start the predictor's code embeddings from the (trained) tokenizer codebook: call
+        once when the predictor stage begins."""
+        self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
+
+    @torch.no_grad()
+    def target_codes(self, history: Tensor, future: Tensor) -> tuple[Tensor, Tensor]:
+        """``(history_codes (b, H, h, w), future_codes (b, F, h, w))`` from frames."""
+        codes = self.tokenizer.encode(torch.cat([history, future], 1))
+        return codes[:, : history.shape[1]], codes[:, history.shape[1] :]
+
+    def forward(self, history: Tensor, future: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Predictor training step on frames ``(b, H, x, y, z)`` and ``(b, F, x, y, z)``
+        (int64); the tokenizer is used frozen. Returns the predictor's ``(logits, losses)``."""
+        history_codes, future_codes = self.target_codes(history, future)
+        return self.predictor(history_codes, future_codes)
+
+    @torch.no_grad()
+    def forecast_codes(self, history: Tensor) -> Tensor:
+        """Predicted future codes ``(b, F, h, w)`` of history frames ``(b, H, x, y, z)``."""
+        return self.predictor.predict(self.tokenizer.encode(history))
+
+    @torch.no_grad()
+    def forecast_probs(self, history: Tensor) -> Tensor:
+        """Coarse forecast ``S^_p``: class probabilities ``(b, F, 18, x, y, z)`` (float32)."""
+        return self.tokenizer.decode(self.forecast_codes(history)).float().softmax(2)
+
+    @torch.no_grad()
+    def forecast(self, history: Tensor) -> Tensor:
+        """Most likely future labels ``(b, F, x, y, z)`` int64."""
+        return self.tokenizer.decode(self.forecast_codes(history)).argmax(2)

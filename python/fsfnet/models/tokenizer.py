@@ -1,16 +1,280 @@
-"""Placeholder: the tokenizer lands with its issue."""
+"""VQ-Mamba tokenizer (stage 1, paper Sec. 3.3 and Eq. 5): occupancy frames <-> code maps.
+
+Dimension letters: ``b`` batch, ``t`` frames, ``x y z`` grid, ``e`` class-embedding width,
+``c`` channels, ``h w`` latent map (``x / 4``, ``y / 4``), ``k`` labels.
+
+Encoder: class embedding per voxel, the ``z`` heights folded into ``z * e`` channels of a 2D
+map, a conv encoder with 2x downsamplings, then a causal temporal Mamba across the frames at
+every latent position (before the codebook), then the vector quantizer. Decoder: convs with
+2x upsamplings back to ``z * e`` channels; the logits of each height slot are dot products
+with the class-embedding table (as OccWorld).
+
+The temporal Mamba is causal over ``t``: the codes of frame ``t`` depend on frames ``<= t``
+only. So encoding ``history + future`` as one sequence gives the history the same codes as
+encoding the history alone, and the future frames the codes they get in context; these are
+the predictor's targets (see :class:`fsfnet.models.predictor.VQMamba`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fsfnet.errors import InputError
+from fsfnet.labels import NUM_LABELS
+from fsfnet.losses import lovasz_softmax_flat
+from fsfnet.models.mamba import ResidualMamba
+from fsfnet.models.quantizer import VectorQuantizer
+
+# Voxel share of each label in Occ3D-nuScenes (DESIGN.md: free 77.5 %, the occupied 22.5 %
+# split as listed there); the logits start at their log, so training starts at the prior.
+OCC3D_LABEL_SHARE: tuple[float, ...] = tuple(
+    [0.225 * p / 100 for p in (0.17, 0.35, 0.03, 0.4, 3.1, 0.13, 0.03, 0.4, 0.08, 0.4, 1.1)]
+    + [0.225 * p / 100 for p in (32.0, 0.8, 9.4, 11.2, 19.3, 21.2)]
+    + [0.775]
+)
+
 
 @dataclass
 class TokenizerConfig:
+    height: int = 16  # z of the grid; folded into channels
+    class_dim: int = 8  # per-voxel class embedding (OccWorld: 8 -> 16 x 8 = 128 channels)
+    # Widths at full, 1/2, 1/4 resolution: len - 1 downsamplings (3 -> 4x, 200 -> 50).
+    channels: tuple[int, ...] = (64, 128, 256)
+    res_blocks: int = 1  # residual blocks per resolution, encoder and decoder
+    in_kernel: int = 3  # kernel of the full-resolution convs (1 makes them per-column)
+    code_dim: int = 128  # codebook width (paper: 512 x 128)
+    num_codes: int = 512
+    temporal_mamba: bool = True  # False: the "w/o temporal Mamba" ablation (plain VQ-VAE)
+    temporal_layers: int = 1  # residual Mamba layers across frames
+    d_state: int = 16
+    ema: bool = True  # EMA codebook updates (else codebook loss)
+    ema_decay: float = 0.99
+    commitment: float = 0.25
+    dead_threshold: float = 1.0  # restart codes whose EMA usage count falls below this
+    ce_weight: float = 10.0  # OccWorld's loss weights: CE x 10, Lovasz x 1, VQ x 1
+    lovasz_weight: float = 1.0
+    vq_weight: float = 1.0
+    lovasz_voxels: int | None = None  # Lovasz on a random subset of voxels (None: all)
+    # Training mode only: each batch is cut to one random (train_crop x train_crop) window
+    # (same place in every frame) before encoding; a conv encoder learns the same from
+    # windows, at a fraction of the cost. None: whole frames.
+    train_crop: int | None = None
+    scan_method: str = "auto"  # selective-scan form; "auto" picks by device
+
     @classmethod
     def paper(cls) -> TokenizerConfig:
         return cls()
 
     @classmethod
     def tiny(cls) -> TokenizerConfig:
-        return cls()
+        """Trains on 2 CPU cores in minutes (200 x 200 x 16 frames)."""
+        return cls(
+            channels=(16, 32, 64),
+            in_kernel=1,
+            code_dim=32,
+            d_state=8,
+            lovasz_voxels=50_000,
+            train_crop=64,
+        )
+
+    @property
+    def downsample(self) -> int:
+        return 2 ** (len(self.channels) - 1)
+
+
+class Tokenizer(nn.Module):
+    """Frames ``(b, t, x, y, z)`` int64 <-> codes ``(b, t, h, w)``; see the module docstring."""
+
+    def __init__(self, cfg: TokenizerConfig) -> None:
+        super().__init__()
+        if any(c % 8 for c in cfg.channels) or not cfg.channels:
+            raise InputError(f"tokenizer channels must be multiples of 8, got {cfg.channels}")
+        self.cfg = cfg
+        self.embed = nn.Embedding(NUM_LABELS, cfg.class_dim)
+        self.class_bias = nn.Parameter(torch.tensor(OCC3D_LABEL_SHARE).log())
+        folded = cfg.height * cfg.class_dim
+        self.encoder = _Encoder(folded, cfg)
+        self.temporal = nn.Sequential(
+            *[
+                ResidualMamba(cfg.code_dim, d_state=cfg.d_state, scan_method=cfg.scan_method)
+                for _ in range(cfg.temporal_layers if cfg.temporal_mamba else 0)
+            ]
+        )
+        self.quantizer = VectorQuantizer(
+            cfg.num_codes,
+            cfg.code_dim,
+            ema=cfg.ema,
+            decay=cfg.ema_decay,
+            commitment=cfg.commitment,
+            dead_threshold=cfg.dead_threshold,
+        )
+        self.decoder = _Decoder(folded, cfg)
+
+    def forward(self, frames: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Reconstruct ``frames (b, t, x, y, z)``: ``(logits (b, t, 18, x, y, z), losses)``.
+
+        ``losses``: ``"loss"`` (weighted total), ``"ce"``, ``"lovasz"``, ``"vq"``, and the
+        detached logs ``"perplexity"`` and ``"live_codes"``. The logits are a permuted view
+        of a channels-last tensor (call ``.contiguous()`` if a layout matters). In training
+        mode with ``cfg.train_crop`` set they cover the random training window only.
+        """
+        frames = self._train_crop(frames)
+        latents = self.latents(frames)  # (b, t, h, w, c)
+        quantized, _, vq = self.quantizer(latents)
+        logits = self._decode_latents(quantized, frames.shape[2:])  # (b, t, x, y, z, k)
+        rows, labels = logits.reshape(-1, NUM_LABELS), frames.reshape(-1)
+        ce = F.cross_entropy(rows, labels)
+        if self.cfg.lovasz_voxels is not None and labels.numel() > self.cfg.lovasz_voxels:
+            pick = torch.randint(labels.numel(), (self.cfg.lovasz_voxels,), device=labels.device)
+            rows, labels = rows[pick], labels[pick]
+        lovasz = lovasz_softmax_flat(rows.float().softmax(1), labels)
+        cfg = self.cfg
+        loss = cfg.ce_weight * ce + cfg.lovasz_weight * lovasz + cfg.vq_weight * vq["vq"]
+        losses = {"loss": loss, "ce": ce.detach(), "lovasz": lovasz.detach()}
+        losses.update(vq=vq["vq"].detach(), perplexity=vq["perplexity"])
+        losses["live_codes"] = vq["live_codes"]
+        return logits.permute(0, 1, 5, 2, 3, 4), losses
+
+    def latents(self, frames: Tensor) -> Tensor:
+        """Pre-quantization features ``(b, t, h, w, c)``: encoder, then temporal Mamba."""
+        self._check_frames(frames)
+        batch, steps, x, y, z = frames.shape
+        emb = self.embed(frames)  # (b, t, x, y, z, e)
+        maps = emb.reshape(batch * steps, x, y, z * self.cfg.class_dim).permute(0, 3, 1, 2)
+        feats = self.encoder(maps)  # (b t, c, h, w)
+        _, c, h, w = feats.shape
+        seqs = feats.reshape(batch, steps, c, h, w).permute(0, 3, 4, 1, 2)  # (b, h, w, t, c)
+        seqs = self.temporal(seqs.reshape(batch * h * w, steps, c))  # (b h w, t, c)
+        return seqs.reshape(batch, h, w, steps, c).permute(0, 3, 1, 2, 4)  # (b, t, h, w, c)
+
+    @torch.no_grad()
+    def encode(self, frames: Tensor) -> Tensor:
+        """Code indices ``(b, t, h, w)`` int64 of ``frames (b, t, x, y, z)``."""
+        return self.quantizer.nearest(self.latents(frames).reshape(-1, self.cfg.code_dim)).reshape(
+            frames.shape[0], frames.shape[1], *self._latent_shape(frames.shape[2:4])
+        )
+
+    def decode(self, codes: Tensor) -> Tensor:
+        """Logits ``(b, t, 18, x, y, z)`` of code indices ``codes (b, t, h, w)``."""
+        if codes.ndim != 4:
+            raise InputError(f"codes must be (b, t, h, w), got shape {tuple(codes.shape)}")
+        factor = self.cfg.downsample
+        grid = (codes.shape[2] * factor, codes.shape[3] * factor, self.cfg.height)
+        logits = self._decode_latents(self.quantizer.lookup(codes), grid)
+        return logits.permute(0, 1, 5, 2, 3, 4)  # (b, t, k, x, y, z), a view
+
+    def _decode_latents(self, quantized: Tensor, grid: tuple[int, ...]) -> Tensor:
+        """Quantized ``(b, t, h, w, c)`` -> channels-last logits ``(b, t, x, y, z, k)``."""
+        batch, steps, h, w, c = quantized.shape
+        x, y, z = grid
+        maps = quantized.reshape(batch * steps, h, w, c).permute(0, 3, 1, 2)  # (b t, c, h, w)
+        feats = self.decoder(maps)  # (b t, z e, x, y)
+        feats = feats.reshape(batch, steps, z, -1, x, y).permute(0, 1, 4, 5, 2, 3)
+        return torch.addmm(  # (b, t, x, y, z, e) @ (e, k)
+            self.class_bias, feats.reshape(-1, self.cfg.class_dim), self.embed.weight.t()
+        ).reshape(batch, steps, x, y, z, NUM_LABELS)
+
+    def _train_crop(self, frames: Tensor) -> Tensor:
+        crop = self.cfg.train_crop
+        if not self.training or crop is None or frames.ndim != 5:
+            return frames
+        factor = self.cfg.downsample
+        crop = max(factor, crop // factor * factor)
+        corner = []
+        for size in frames.shape[2:4]:
+            slots = max(0, size - crop) // factor + 1
+            corner.append(int(torch.randint(slots, (1,))) * factor)
+        x0, y0 = corner
+        return frames[:, :, x0 : x0 + crop, y0 : y0 + crop]
+
+    def _latent_shape(self, xy: tuple[int, ...]) -> tuple[int, int]:
+        factor = self.cfg.downsample
+        return xy[0] // factor, xy[1] // factor
+
+    def _check_frames(self, frames: Tensor) -> None:
+        if frames.ndim != 5 or frames.dtype != torch.int64:
+            raise InputError(
+                f"frames must be int64 (b, t, x, y, z), got {frames.dtype} {tuple(frames.shape)}"
+            )
+        factor = self.cfg.downsample
+        x, y, z = frames.shape[2:]
+        if z != self.cfg.height or x % factor or y % factor:
+            raise InputError(
+                f"frames must have z = {self.cfg.height} and x, y divisible by {factor}, "
+                f"got {tuple(frames.shape[2:])}"
+            )
+        if frames.numel() and (int(frames.min()) < 0 or int(frames.max()) >= NUM_LABELS):
+            raise InputError(f"frame labels must lie in 0..{NUM_LABELS - 1}")
+
+
+class ResBlock(nn.Module):
+    """GroupNorm-SiLU-conv twice, plus the input."""
+
+    def __init__(self, channels: int, kernel: int = 3) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            _norm(channels),
+            nn.SiLU(),
+            nn.Conv2d(channels, channels, kernel, padding=kernel // 2),
+            _norm(channels),
+            nn.SiLU(),
+            nn.Conv2d(channels, channels, kernel, padding=kernel // 2),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.body(x)
+
+
+class _Encoder(nn.Module):
+    def __init__(self, folded: int, cfg: TokenizerConfig) -> None:
+        super().__init__()
+        ch = cfg.channels
+        layers: list[nn.Module] = [
+            nn.Conv2d(folded, ch[0], cfg.in_kernel, padding=cfg.in_kernel // 2)
+        ]
+        for i in range(len(ch) - 1):
+            kernel = cfg.in_kernel if i == 0 else 3
+            layers += [ResBlock(ch[i], kernel) for _ in range(cfg.res_blocks)]
+            layers.append(nn.Conv2d(ch[i], ch[i + 1], 3, stride=2, padding=1))
+        layers += [ResBlock(ch[-1]) for _ in range(cfg.res_blocks)]
+        layers += [_norm(ch[-1]), nn.SiLU(), nn.Conv2d(ch[-1], cfg.code_dim, 1)]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class _Decoder(nn.Module):
+    def __init__(self, folded: int, cfg: TokenizerConfig) -> None:
+        super().__init__()
+        ch = cfg.channels
+        layers: list[nn.Module] = [nn.Conv2d(cfg.code_dim, ch[-1], 3, padding=1)]
+        layers += [ResBlock(ch[-1]) for _ in range(cfg.res_blocks)]
+        for i in range(len(ch) - 2, -1, -1):
+            kernel = cfg.in_kernel if i == 0 else 3
+            # 2x2 stride-2 transposed conv: each sub-pixel gets its own weights.
+            layers.append(nn.ConvTranspose2d(ch[i + 1], ch[i], 2, stride=2))
+            layers += [ResBlock(ch[i], kernel) for _ in range(cfg.res_blocks)]
+        layers += [_norm(ch[0]), nn.SiLU()]
+        last = nn.Conv2d(ch[0], folded, cfg.in_kernel, padding=cfg.in_kernel // 2)
+        with torch.no_grad():  # small start: the logits begin near the class prior
+            last.weight.mul_(0.1)
+            if last.bias is not None:
+                last.bias.zero_()
+        self.net = nn.Sequential(*layers, last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def _norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(32, channels // 8), channels)
+
+
+def probs_from_logits(logits: Tensor) -> Tensor:
+    """Per-voxel class probabilities of tokenizer logits ``(b, t, 18, x, y, z)``."""
+    return F.softmax(logits.float(), dim=2)

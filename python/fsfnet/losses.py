@@ -1,0 +1,131 @@
+"""Segmentation losses: Lovasz-softmax (Berman et al., CVPR 2018) and cross-entropy helpers.
+
+Inputs follow ``torch.nn.functional.cross_entropy``: scores ``(b, k, ...)`` with the classes
+on dim 1 and labels ``(b, ...)`` int64. ``ignore`` (a label value) and ``mask`` (bool, like
+the labels, True = counted) drop voxels from a loss.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from fsfnet.errors import InputError
+
+
+def lovasz_grad(gt_sorted: Tensor) -> Tensor:
+    """Gradient of the Lovasz extension of the Jaccard loss at errors sorted descending.
+
+    ``gt_sorted`` (m,) is 1 where the sorted voxel belongs to the class. Entry ``i`` is
+    ``J(i) - J(i - 1)`` where ``J(i)`` is the Jaccard loss when the ``i + 1`` largest errors
+    are the mispredicted set.
+    """
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    if gt_sorted.numel() > 1:
+        jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    return jaccard
+
+
+def lovasz_softmax_flat(probs: Tensor, labels: Tensor, classes: str = "present") -> Tensor:
+    """Lovasz-softmax on ``probs (m, k)`` (rows sum to 1) and ``labels (m,)``.
+
+    ``classes="present"`` averages over the classes that occur in ``labels`` (the paper's
+    choice); ``"all"`` over every class (an absent class contributes its largest
+    probability: the Lovasz extension at a set with no ground truth).
+    """
+    if classes not in ("present", "all"):
+        raise InputError(f"classes must be 'present' or 'all', got {classes!r}")
+    if probs.numel() == 0:
+        return probs.sum() * 0.0
+    num_classes = probs.shape[1]
+    terms = []
+    for c in range(num_classes):
+        fg = (labels == c).to(probs.dtype)
+        if classes == "present" and fg.sum() == 0:
+            continue
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, order = torch.sort(errors, descending=True)
+        terms.append(torch.dot(errors_sorted, lovasz_grad(fg[order])))
+    if not terms:
+        return probs.sum() * 0.0
+    return torch.stack(terms).mean()
+
+
+def lovasz_softmax(
+    probs: Tensor,
+    labels: Tensor,
+    classes: str = "present",
+    ignore: int | None = None,
+    mask: Tensor | None = None,
+    max_voxels: int | None = None,
+    from_logits: bool = False,
+) -> Tensor:
+    """Lovasz-softmax loss of class probabilities ``probs (b, k, ...)`` against ``labels``.
+
+    ``max_voxels`` evaluates the loss on that many voxels drawn uniformly at random (torch's
+    global generator; a cheaper estimate for large 3D grids, where sorting is the cost);
+    ``None`` uses them all. ``from_logits`` applies the softmax (after the draw) itself.
+    """
+    flat_probs, flat_labels = _flatten(probs, labels, ignore, mask)
+    if max_voxels is not None and flat_labels.numel() > max_voxels:
+        rows = torch.randperm(flat_labels.numel(), device=flat_labels.device)[:max_voxels]
+        flat_probs, flat_labels = flat_probs[rows], flat_labels[rows]
+    if from_logits:
+        flat_probs = flat_probs.float().softmax(1)
+    return lovasz_softmax_flat(flat_probs, flat_labels, classes)
+
+
+def cross_entropy(
+    logits: Tensor,
+    labels: Tensor,
+    weight: Tensor | None = None,
+    ignore: int | None = None,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """Mean cross-entropy of ``logits (b, k, ...)`` against ``labels (b, ...)``.
+
+    ``weight (k,)`` weighs the classes; ``ignore`` and ``mask`` drop voxels. Returns 0 (with a
+    gradient path) when nothing is left.
+    """
+    if mask is None:
+        return F.cross_entropy(
+            logits, labels, weight=weight, ignore_index=-100 if ignore is None else ignore
+        )
+    flat_logits, flat_labels = _flatten(logits, labels, ignore, mask)
+    if flat_labels.numel() == 0:
+        return logits.sum() * 0.0
+    return F.cross_entropy(flat_logits, flat_labels, weight=weight)
+
+
+def _flatten(
+    scores: Tensor, labels: Tensor, ignore: int | None, mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """``(b, k, ...)`` and ``(b, ...)`` -> kept rows ``(m, k)`` and ``(m,)``."""
+    if (
+        scores.ndim < 2
+        or scores.shape[0] != labels.shape[0]
+        or scores.shape[2:] != labels.shape[1:]
+    ):
+        raise InputError(
+            f"scores must be (b, k, ...) matching labels (b, ...), got {tuple(scores.shape)} "
+            f"and {tuple(labels.shape)}"
+        )
+    if labels.dtype != torch.int64:
+        raise InputError(f"labels must be int64, got {labels.dtype}")
+    num_classes = scores.shape[1]
+    flat_scores = scores.movedim(1, -1).reshape(-1, num_classes)
+    flat_labels = labels.reshape(-1)
+    keep = torch.ones_like(flat_labels, dtype=torch.bool)
+    if mask is not None:
+        if mask.shape != labels.shape:
+            raise InputError(f"mask must have the labels' shape {tuple(labels.shape)}")
+        keep &= mask.reshape(-1).bool()
+    if ignore is not None:
+        keep &= flat_labels != ignore
+    if bool(keep.all()):
+        return flat_scores, flat_labels
+    return flat_scores[keep], flat_labels[keep]

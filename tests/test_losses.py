@@ -1,0 +1,90 @@
+"""Lovasz-softmax against the Lovasz extension computed from its definition."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from fsfnet.errors import InputError
+from fsfnet.losses import cross_entropy, lovasz_grad, lovasz_softmax
+
+
+def _extension_by_integral(errors: np.ndarray, fg: np.ndarray) -> float:
+    """Lovasz extension of the Jaccard loss: integral over t of J({i: e_i > t})."""
+    levels = np.concatenate([[0.0], np.unique(errors)])
+    total = 0.0
+    for lo, hi in itertools.pairwise(levels):
+        wrong = errors > lo  # the set {e > t} for every t in [lo, hi)
+        union = np.logical_or(fg, wrong).sum()
+        total += (hi - lo) * (wrong.sum() / union if union else 0.0)
+    return total
+
+
+def _reference(probs: np.ndarray, labels: np.ndarray) -> float:
+    terms = []
+    for c in range(probs.shape[1]):
+        fg = labels == c
+        if fg.any():
+            terms.append(_extension_by_integral(np.abs(fg - probs[:, c]), fg))
+    return float(np.mean(terms))
+
+
+def test_lovasz_grad_by_hand() -> None:
+    # sorted gt [1, 0, 1]: J = 1 - (2 - cumsum) / (2 + cumsum(1 - gt)) = [1/2, 2/3, 1]
+    grad = lovasz_grad(torch.tensor([1.0, 0.0, 1.0]))
+    torch.testing.assert_close(grad, torch.tensor([0.5, 1 / 6, 1 / 3]))
+
+
+def test_lovasz_softmax_equals_extension_definition() -> None:
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 5, 6, 7, generator=gen)
+    labels = torch.randint(0, 4, (2, 6, 7), generator=gen)  # class 4 absent
+    probs = logits.softmax(1)
+    got = lovasz_softmax(probs, labels)
+    flat = probs.movedim(1, -1).reshape(-1, 5).numpy().astype(np.float64)
+    assert float(got) == pytest.approx(_reference(flat, labels.reshape(-1).numpy()), abs=1e-5)
+
+
+def test_lovasz_of_hard_predictions_is_one_minus_iou() -> None:
+    gen = torch.Generator().manual_seed(1)
+    labels = torch.randint(0, 3, (1, 50), generator=gen)
+    pred = torch.where(torch.rand(1, 50, generator=gen) < 0.3, (labels + 1) % 3, labels)
+    probs = F.one_hot(pred, 3).float().movedim(-1, 1)  # (1, 3, 50)
+    ious = []
+    for c in range(3):
+        inter = ((pred == c) & (labels == c)).sum().item()
+        union = ((pred == c) | (labels == c)).sum().item()
+        ious.append(inter / union)
+    assert float(lovasz_softmax(probs, labels)) == pytest.approx(1 - np.mean(ious), abs=1e-6)
+
+
+def test_ignore_and_mask_drop_voxels() -> None:
+    gen = torch.Generator().manual_seed(2)
+    logits = torch.randn(1, 4, 30, generator=gen)
+    labels = torch.randint(0, 4, (1, 30), generator=gen)
+    mask = torch.rand(1, 30, generator=gen) < 0.6
+    probs = logits.softmax(1)
+    kept = lovasz_softmax(probs[..., mask[0]], labels[..., mask[0]])
+    torch.testing.assert_close(lovasz_softmax(probs, labels, mask=mask), kept)
+    ignored = labels.masked_fill(~mask, 3)
+    keep = ignored[0] != 3
+    expected = lovasz_softmax(probs[..., keep], ignored[..., keep])
+    torch.testing.assert_close(lovasz_softmax(probs, ignored, ignore=3), expected)
+    ce = cross_entropy(logits, labels, mask=mask)
+    torch.testing.assert_close(ce, F.cross_entropy(logits[..., mask[0]], labels[..., mask[0]]))
+    assert float(lovasz_softmax(logits, labels, max_voxels=10, from_logits=True)) > 0
+
+
+def test_all_classes_penalises_an_absent_class_and_shapes_are_checked() -> None:
+    labels = torch.zeros(1, 4, dtype=torch.int64)
+    probs = torch.tensor([[[0.9, 0.8, 0.7, 0.6], [0.1, 0.2, 0.3, 0.4]]])
+    present = lovasz_softmax(probs, labels)
+    every = lovasz_softmax(probs, labels, classes="all")
+    # absent class 1 adds its largest probability 0.4 to the mean
+    assert float(every) == pytest.approx((float(present) + 0.4) / 2, abs=1e-6)
+    with pytest.raises(InputError, match="labels"):
+        lovasz_softmax(probs, labels[:, :3])

@@ -1,0 +1,96 @@
+"""U-Mamba predictor and the VQ-Mamba wrapper: shapes, learning, targets, repeatability."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from fsfnet.errors import InputError
+from fsfnet.models.predictor import Predictor, PredictorConfig, VQMamba
+from fsfnet.models.tokenizer import TokenizerConfig
+
+
+def _small(**changes: object) -> PredictorConfig:
+    fields: dict[str, object] = {"num_codes": 64, "code_dim": 16, **changes}
+    return dataclasses.replace(PredictorConfig.tiny(), **fields)
+
+
+def test_paper_preset_shapes() -> None:
+    torch.manual_seed(0)
+    cfg = PredictorConfig.paper()
+    assert (cfg.history, cfg.future, cfg.num_codes, len(cfg.channels)) == (4, 4, 512, 3)
+    predictor = Predictor(cfg)
+    history = torch.randint(0, 512, (1, 4, 50, 50))
+    future = torch.randint(0, 512, (1, 4, 50, 50))
+    with torch.no_grad():
+        logits, losses = predictor(history, future)
+    assert logits.shape == (1, 4, 512, 50, 50)
+    # untrained: cross-entropy near log(512) = 6.24
+    assert abs(float(losses["loss"]) - 6.24) < 1.0
+
+
+def test_loss_decreases_and_predict_returns_codes() -> None:
+    torch.manual_seed(1)
+    predictor = Predictor(_small())
+    history = torch.randint(0, 64, (2, 4, 12, 12))
+    future = history.roll(1, dims=3)  # a learnable map: the last frame shifted
+    optimizer = torch.optim.Adam(predictor.parameters(), lr=5e-3)
+    losses_seen = []
+    for _ in range(10):
+        _, losses = predictor(history, future)
+        optimizer.zero_grad()
+        losses["loss"].backward()
+        optimizer.step()
+        losses_seen.append(float(losses["loss"].detach()))
+    assert losses_seen[-1] < 0.85 * losses_seen[0], losses_seen
+    codes = predictor.predict(history)
+    assert codes.shape == (2, 4, 12, 12) and codes.dtype == torch.int64
+    assert 0 <= int(codes.min()) and int(codes.max()) < 64
+    with pytest.raises(InputError, match="history_codes"):
+        predictor(history[:, :3])
+    with pytest.raises(InputError, match="lie in"):
+        predictor(history + 64)
+
+
+def test_seeded_runs_are_repeatable() -> None:
+    history = torch.randint(0, 64, (1, 4, 8, 8), generator=torch.Generator().manual_seed(2))
+
+    def run() -> list[float]:
+        torch.manual_seed(4)
+        predictor = Predictor(_small(orders=("row", "col")))
+        optimizer = torch.optim.SGD(predictor.parameters(), lr=0.1)
+        seen = []
+        for _ in range(2):
+            _, losses = predictor(history, history)
+            optimizer.zero_grad()
+            losses["loss"].backward()
+            optimizer.step()
+            seen.append(float(losses["loss"].detach()))
+        return seen
+
+    assert run() == run()
+
+
+def test_vq_mamba_targets_and_forecast_probs() -> None:
+    torch.manual_seed(5)
+    tok_cfg = dataclasses.replace(
+        TokenizerConfig.tiny(), height=8, num_codes=64, code_dim=16, dead_threshold=0.0
+    )
+    model = VQMamba(tok_cfg, _small()).eval()
+    torch.testing.assert_close(model.predictor.embed.weight, model.tokenizer.quantizer.codebook)
+    frames = torch.randint(0, 18, (1, 8, 16, 16, 8))
+    history, future = frames[:, :4], frames[:, 4:]
+    history_codes, future_codes = model.target_codes(history, future)
+    assert torch.equal(history_codes, model.tokenizer.encode(history))  # causal temporal Mamba
+    assert torch.equal(future_codes, model.tokenizer.encode(frames)[:, 4:])
+    logits, losses = model(history, future)
+    assert logits.shape == (1, 4, 64, 4, 4) and "loss" in losses
+    probs = model.forecast_probs(history)
+    assert probs.shape == (1, 4, 18, 16, 16, 8)
+    torch.testing.assert_close(probs.sum(2), torch.ones(1, 4, 16, 16, 8))
+    expected = model.tokenizer.decode(model.predictor.predict(history_codes)).argmax(2)
+    assert torch.equal(model.forecast(history), expected)
+    with pytest.raises(InputError, match="match"):
+        VQMamba(tok_cfg, _small(num_codes=32))

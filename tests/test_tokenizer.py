@@ -1,0 +1,131 @@
+"""VQ-Mamba tokenizer: paper-preset shapes, overfitting one batch, causality, repeatability."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from fsfnet.errors import InputError
+from fsfnet.models.tokenizer import Tokenizer, TokenizerConfig
+
+
+def _boxes(gen: torch.Generator, frames: int, size: int, height: int, boxes: int) -> torch.Tensor:
+    """Frames of random labelled boxes, drawn afresh each frame: copying a frame is poor."""
+    out = torch.full((frames, size, size, height), 17, dtype=torch.int64)
+    for t in range(frames):
+        for _ in range(boxes):
+            x0, y0 = torch.randint(0, size - 6, (2,), generator=gen).tolist()
+            dx, dy, dz = torch.randint(3, 7, (3,), generator=gen).tolist()
+            out[t, x0 : x0 + dx, y0 : y0 + dy, :dz] = int(torch.randint(0, 17, (1,), generator=gen))
+    return out
+
+
+def _iou(pred: torch.Tensor, truth: torch.Tensor) -> float:
+    p, g = pred != 17, truth != 17
+    return float((p & g).sum() / (p | g).sum())
+
+
+def _small_config(**changes: object) -> TokenizerConfig:
+    # 8 heights, no dead-code restarts: one 4 x 4 x 4 batch holds only 64 latent vectors.
+    base = dataclasses.replace(TokenizerConfig.tiny(), height=8, dead_threshold=0.0)
+    return dataclasses.replace(base, **changes)
+
+
+def test_paper_preset_shapes_on_a_full_sequence() -> None:
+    torch.manual_seed(0)
+    cfg = TokenizerConfig.paper()
+    assert (cfg.num_codes, cfg.code_dim, cfg.downsample) == (512, 128, 4)
+    # Lovasz on a voxel sample: sorting all 2.56 M voxels per class would dominate the test.
+    tokenizer = Tokenizer(dataclasses.replace(cfg, lovasz_voxels=100_000))
+    frames = torch.randint(0, 18, (1, 4, 200, 200, 16))
+    with torch.no_grad():
+        logits, losses = tokenizer(frames)
+    assert logits.shape == (1, 4, 18, 200, 200, 16)
+    assert set(losses) >= {"loss", "ce", "lovasz", "vq", "perplexity", "live_codes"}
+    assert torch.isfinite(losses["loss"]) and 1 <= losses["live_codes"] <= 512
+
+
+def test_tiny_tokenizer_overfits_one_batch_far_above_copying() -> None:
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(0)
+    frames = _boxes(gen, 4, 16, 8, 3)[None]  # (1, 4, 16, 16, 8)
+    copy_iou = sum(_iou(frames[:, t - 1], frames[:, t]) for t in range(1, 4)) / 3
+    tokenizer = Tokenizer(_small_config())
+    optimizer = torch.optim.Adam(tokenizer.parameters(), lr=5e-3)
+    first = None
+    for _ in range(100):
+        _, losses = tokenizer(frames)
+        optimizer.zero_grad()
+        losses["loss"].backward()
+        optimizer.step()
+        first = float(losses["loss"].detach()) if first is None else first
+    tokenizer.eval()
+    with torch.no_grad():
+        recon = tokenizer.decode(tokenizer.encode(frames)).argmax(2)
+    assert float(losses["loss"].detach()) < 0.3 * first
+    assert copy_iou < 0.2
+    assert _iou(recon, frames) > 0.45 > 2 * copy_iou
+
+
+def test_temporal_mamba_is_causal_and_can_be_ablated() -> None:
+    torch.manual_seed(1)
+    gen = torch.Generator().manual_seed(1)
+    frames = _boxes(gen, 6, 16, 8, 3)[None]
+    tokenizer = Tokenizer(_small_config()).eval()
+    torch.testing.assert_close(tokenizer.encode(frames)[:, :4], tokenizer.encode(frames[:, :4]))
+    latents = tokenizer.latents(frames)
+    later = frames.clone()
+    later[:, 5] = 17
+    assert torch.equal(tokenizer.latents(later)[:, :5], latents[:, :5])
+    assert not torch.equal(tokenizer.latents(later)[:, 5], latents[:, 5])
+    plain = Tokenizer(_small_config(temporal_mamba=False))
+    assert len(plain.temporal) == 0
+    codes = plain.eval().encode(frames)
+    assert codes.shape == (1, 6, 4, 4) and codes.dtype == torch.int64
+    assert plain.decode(codes).shape == (1, 6, 18, 16, 16, 8)
+
+
+def test_seeded_training_is_repeatable_and_state_round_trips() -> None:
+    gen = torch.Generator().manual_seed(2)
+    frames = _boxes(gen, 2, 16, 8, 2)[None]
+
+    def run() -> tuple[list[float], Tokenizer]:
+        torch.manual_seed(3)
+        tokenizer = Tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
+        optimizer = torch.optim.Adam(tokenizer.parameters(), lr=1e-3)
+        history = []
+        for _ in range(3):
+            _, losses = tokenizer(frames)
+            optimizer.zero_grad()
+            losses["loss"].backward()
+            optimizer.step()
+            history.append(float(losses["loss"].detach()))
+        return history, tokenizer
+
+    (first, model), (second, _) = run(), run()
+    assert first == second
+    twin = Tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
+    twin.load_state_dict(model.state_dict())
+    assert torch.equal(twin.eval().encode(frames), model.eval().encode(frames))
+
+
+def test_bad_frames_raise_input_error() -> None:
+    tokenizer = Tokenizer(_small_config())
+    with pytest.raises(InputError, match="int64"):
+        tokenizer(torch.zeros(1, 2, 16, 16, 8, dtype=torch.uint8))
+    with pytest.raises(InputError, match="divisible"):
+        tokenizer(torch.zeros(1, 2, 18, 16, 8, dtype=torch.int64))
+    with pytest.raises(InputError, match="labels"):
+        tokenizer(torch.full((1, 2, 16, 16, 8), 18, dtype=torch.int64))
+
+
+def test_train_crop_cuts_training_batches_only() -> None:
+    torch.manual_seed(6)
+    frames = torch.randint(0, 18, (1, 2, 16, 16, 8))
+    tokenizer = Tokenizer(_small_config(train_crop=8))
+    logits, _ = tokenizer(frames)
+    assert logits.shape == (1, 2, 18, 8, 8, 8)
+    with torch.no_grad():
+        assert tokenizer.eval()(frames)[0].shape == (1, 2, 18, 16, 16, 8)
