@@ -1,0 +1,221 @@
+"""Quality Fusion: shapes, gradients, the gate, the class weights, and that it learns."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from fsfnet.errors import InputError
+from fsfnet.losses import lovasz_softmax
+from fsfnet.models.fusion import FusionConfig, QualityFusion, class_weight_ranks
+
+C = 18
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    # Tiny tensors: on a shared 2-core machine, OpenMP's second thread costs far more in
+    # waiting than it saves (measured: 45 s against 0.5 s for the toy training below).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _inputs(
+    b: int = 2, f: int = 2, x: int = 12, y: int = 10, z: int = 16, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    bev = torch.randint(0, C, (b, f, x, y, z), generator=gen)
+    probs = torch.softmax(3 * torch.randn(b, f, C, x, y, z, generator=gen), dim=2)
+    target = torch.randint(0, C, (b, f, x, y, z), generator=gen)
+    return bev, probs, target
+
+
+def test_shapes_and_loss_terms() -> None:
+    torch.manual_seed(0)
+    fusion = QualityFusion(FusionConfig.tiny())
+    bev, probs, target = _inputs()
+    out, losses = fusion(bev, probs, target)
+    assert out.logits.shape == (2, 2, C, 12, 10, 16)
+    assert out.features.shape == (2, 2, fusion.feature_dim, 12, 10)
+    logits = out.logits.reshape(4, C, 12, 10, 16)
+    flat_target = target.reshape(4, 12, 10, 16)
+    ce = F.cross_entropy(logits, flat_target)
+    lovasz = lovasz_softmax(torch.softmax(logits, dim=1), flat_target)
+    assert torch.allclose(losses["ce"], ce)
+    assert torch.allclose(losses["loss"], ce + fusion.cfg.lovasz_weight * lovasz)
+    assert fusion(bev, probs)[1] == {}
+
+
+def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
+    # The U-Net's head starts at zero, so the logits are skip_scale * F_p with w = 0.5.
+    fusion = QualityFusion(FusionConfig.tiny())
+    bev, probs, _ = _inputs(b=1, f=1, seed=1)
+    out, _ = fusion(bev, probs)
+    vq = probs.argmax(dim=2)
+    expected = 0.5 * F.one_hot(bev, C) + 0.5 * F.one_hot(vq, C)  # (B, F, X, Y, Z, C)
+    expected = fusion.cfg.skip_scale * expected.permute(0, 1, 5, 2, 3, 4)
+    assert torch.allclose(out.logits, expected)
+
+
+def test_every_parameter_gets_a_gradient() -> None:
+    torch.manual_seed(0)
+    fusion = QualityFusion(FusionConfig.tiny())
+    torch.nn.init.normal_(fusion.head.weight, std=0.1)  # open the U-Net path
+    for param in (fusion.gate_pair, fusion.gate_confidence, fusion.rank_log_weight):
+        torch.nn.init.normal_(param, std=0.5)
+    bev, probs, target = _inputs(seed=2)
+    _, losses = fusion(bev, probs, target)
+    losses["loss"].backward()
+    missing = [
+        name
+        for name, p in fusion.named_parameters()
+        if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0
+    ]
+    # The horizon bias of frames 2..7 is unused with two future frames; nothing else may be.
+    assert missing == [], missing
+
+
+def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
+    fusion = QualityFusion(FusionConfig.tiny())
+    with torch.no_grad():
+        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
+            param.normal_(std=30.0)
+    bev, probs, _ = _inputs(b=1, f=3, seed=3)
+    b, f, c, x, y, z = probs.shape
+    horizon = torch.arange(f).repeat(b)
+    with torch.no_grad():
+        gates = fusion.gate(
+            bev.reshape(-1, x, y, z),
+            probs.argmax(2).reshape(-1, x, y, z),
+            probs.reshape(-1, c, x, y, z),
+            horizon,
+        )
+    for w in gates:
+        assert w.shape == (b * f, x, y, z)
+        assert float(w.min()) >= 0.0
+        assert float(w.max()) <= 1.0
+        assert float(w.min()) < 0.01 and float(w.max()) > 0.99  # it can open and close
+    # A pair (BEV 4, VQ 11) with a strongly positive gate on both classes picks VQ's label.
+    pair_fusion = QualityFusion(FusionConfig.tiny())
+    with torch.no_grad():
+        pair_fusion.gate_pair[4, 11] = 20.0
+    bev_one = torch.full((1, 1, 2, 2, 16), 4)
+    probs_one = F.one_hot(torch.full((1, 1, 2, 2, 16), 11), C).permute(0, 1, 5, 2, 3, 4).float()
+    logits = pair_fusion(bev_one, probs_one)[0].logits
+    assert bool((logits.argmax(dim=2) == 11).all())
+
+
+def test_coarse_fusion_matches_a_per_voxel_loop() -> None:
+    # With the U-Net's head at zero the logits are skip_scale * F_p^T (Eq. 8-10); rebuild
+    # them voxel by voxel from the parameters with plain NumPy.
+    torch.manual_seed(6)
+    fusion = QualityFusion(FusionConfig.tiny())
+    with torch.no_grad():
+        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
+            param.normal_()
+        fusion.gate_horizon.normal_()
+        fusion.rank_log_weight.normal_(std=0.5)
+        fusion.skip_scale.fill_(2.5)
+    bev, probs, _ = _inputs(b=1, f=2, x=2, y=3, seed=7)
+    with torch.no_grad():
+        logits = fusion(bev, probs)[0].logits.numpy()
+    pair, conf = fusion.gate_pair.detach().numpy(), fusion.gate_confidence.detach().numpy()
+    height, frame_bias = fusion.gate_height.detach().numpy(), fusion.gate_horizon.detach().numpy()
+    theta = fusion.rank_log_weight.detach().numpy()
+    p = probs.numpy()
+    vq = p.argmax(axis=2)
+    expected = np.zeros_like(logits)
+    for f in range(2):
+        counts = np.bincount(vq[0, f].ravel(), minlength=C)
+        rank = np.empty(C, dtype=np.int64)
+        rank[np.argsort(-counts, kind="stable")] = np.arange(C)
+        alpha = np.exp(theta[rank])
+        for i, j, k in np.ndindex(2, 3, 16):
+            lb, lv = int(bev[0, f, i, j, k]), int(vq[0, f, i, j, k])
+            for cls in range(C):
+                gate = pair[lb, lv, cls] + conf[cls, 0] * p[0, f, lv, i, j, k]
+                gate += conf[cls, 1] * p[0, f, lb, i, j, k] + height[cls, k] + frame_bias[f, cls]
+                w = 1 / (1 + np.exp(-gate))
+                value = (1 - w) * (cls == lb) + w * (cls == lv)
+                expected[0, f, cls, i, j, k] = 2.5 * alpha[cls] * value
+    np.testing.assert_allclose(logits, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_class_weight_ranks_hand_computed() -> None:
+    labels = torch.tensor([3, 3, 3, 3, 3, 17, 17, 17, 0, 0, 0, 5]).reshape(1, 3, 4)
+    ranks = class_weight_ranks(labels)[0].tolist()
+    # 3 (5 voxels) first; 0 and 17 (3 each) tie, the lower index first; then 5; then the
+    # absent classes in index order.
+    expected = {3: 0, 0: 1, 17: 2, 5: 3}
+    absent = [c for c in range(C) if c not in expected]
+    expected.update({c: 4 + i for i, c in enumerate(absent)})
+    assert ranks == [expected[c] for c in range(C)]
+
+    fusion = QualityFusion(FusionConfig.tiny())
+    with torch.no_grad():
+        fusion.rank_log_weight.copy_(torch.arange(C) * 0.1)
+    alpha = fusion.class_weights(labels.reshape(1, 3, 4, 1))[0]
+    assert torch.allclose(alpha, torch.exp(torch.tensor([expected[c] * 0.1 for c in range(C)])))
+
+
+def test_class_weight_ranks_match_a_stable_numpy_sort() -> None:
+    rng = np.random.default_rng(4)
+    labels = rng.choice([0, 4, 11, 13, 17], p=[0.1, 0.2, 0.2, 0.1, 0.4], size=(5, 6, 6, 4))
+    ranks = class_weight_ranks(torch.from_numpy(labels)).numpy()
+    for n in range(5):
+        counts = np.bincount(labels[n].ravel(), minlength=C)
+        order = np.argsort(-counts, kind="stable")  # most frequent first, ties by index
+        expected = np.empty(C, dtype=np.int64)
+        expected[order] = np.arange(C)
+        np.testing.assert_array_equal(ranks[n], expected)
+
+
+def test_fusion_learns_to_pick_the_right_input() -> None:
+    # Ground truth follows VQ-Mamba where it is confident and BEV flow where it is not, so
+    # neither input alone is right; the gate can tell them apart from the VQ probabilities.
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(5)
+    shape = (1, 2, 8, 8, 16)
+    bev = torch.randint(0, C, shape, generator=gen)
+    vq = torch.randint(0, C, shape, generator=gen)
+    confident = torch.rand(shape, generator=gen) < 0.5
+    confidence = torch.where(confident, 0.9, 0.3)[:, :, None]
+    probs = F.one_hot(vq, C).permute(0, 1, 5, 2, 3, 4) * confidence + (1 - confidence) / C
+    target = torch.where(confident, vq, bev)
+    fusion = QualityFusion(FusionConfig.tiny())
+    optimizer = torch.optim.Adam(fusion.parameters(), lr=0.1)
+    for _ in range(15):
+        optimizer.zero_grad()
+        _, losses = fusion(bev, probs, target)
+        losses["loss"].backward()
+        optimizer.step()
+    with torch.no_grad():
+        predicted = fusion(bev, probs)[0].logits.argmax(dim=2)
+    accuracy = float((predicted == target).float().mean())
+    bev_accuracy = float((bev == target).float().mean())
+    vq_accuracy = float((vq == target).float().mean())
+    assert max(bev_accuracy, vq_accuracy) < 0.6
+    assert accuracy > 0.97, (accuracy, bev_accuracy, vq_accuracy)
+
+
+def test_bad_inputs_are_refused() -> None:
+    fusion = QualityFusion(FusionConfig.tiny())
+    bev, probs, target = _inputs(b=1, f=1, x=4, y=4)
+    with pytest.raises(InputError, match="vq_probs"):
+        fusion(bev, probs[:, :, :17])
+    with pytest.raises(InputError, match="bev_labels"):
+        fusion(bev[..., :8], probs)
+    with pytest.raises(InputError, match="bev_labels"):
+        fusion(bev.float(), probs)
+    with pytest.raises(InputError, match="heights"):
+        fusion(bev[..., :8], probs[..., :8])
+    with pytest.raises(InputError, match="target"):
+        fusion(bev, probs, target[..., :3, :])
+    with pytest.raises(InputError, match="channels"):
+        QualityFusion(FusionConfig(channels=(8, 16)))

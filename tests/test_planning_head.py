@@ -1,0 +1,107 @@
+"""Planning head: output shape, the constant-velocity start, gradients, and that it learns."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+from fsfnet.errors import InputError
+from fsfnet.models.planning import PlanningConfig, PlanningHead, constant_velocity
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    # Tiny tensors: on a shared 2-core machine, OpenMP's second thread costs far more in
+    # waiting than it saves (measured: 45 s against 0.5 s for the toy training below).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _head(seed: int = 0) -> PlanningHead:
+    torch.manual_seed(seed)
+    return PlanningHead(PlanningConfig.tiny())
+
+
+def _straight_history(b: int, speed: float = 2.0) -> torch.Tensor:
+    """(B, 4, 2): the ego drove along x at ``speed`` m per frame, ending at the origin."""
+    steps = torch.arange(-3, 1, dtype=torch.float32) * speed
+    return torch.stack([steps, torch.zeros(4)], dim=-1).expand(b, 4, 2).clone()
+
+
+def test_untrained_head_is_constant_velocity() -> None:
+    head = _head()
+    features = torch.randn(2, 3, head.cfg.feature_dim, 8, 8)
+    traj, losses = head(features, _straight_history(2))
+    assert traj.shape == (2, 3, 2)
+    assert losses == {}
+    expected = torch.tensor([[2.0, 0.0], [4.0, 0.0], [6.0, 0.0]]).expand(2, 3, 2)
+    assert torch.allclose(traj, expected)
+    # A curved history: the last displacement (1, 1) repeats from the last position (0, 0).
+    history = torch.tensor([[[-3.0, -0.5], [-2.0, -0.5], [-1.0, -1.0], [0.0, 0.0]]])
+    assert torch.allclose(constant_velocity(history, 2), torch.tensor([[[1.0, 1.0], [2.0, 2.0]]]))
+
+
+def test_loss_and_gradients_reach_features_and_every_parameter() -> None:
+    head = _head(1)
+    torch.nn.init.normal_(head.out.weight, std=0.1)  # open the path through the decoder
+    features = torch.randn(2, 4, head.cfg.feature_dim, 6, 6, requires_grad=True)
+    target = torch.randn(2, 4, 2)
+    traj, losses = head(features, _straight_history(2), target)
+    expected = ((traj - target) ** 2).sum(-1).mean()
+    assert torch.allclose(losses["loss"], expected)
+    assert torch.allclose(losses["l2"], ((traj - target) ** 2).sum(-1).sqrt().mean())
+    losses["loss"].backward()
+    assert features.grad is not None and features.grad.abs().sum() > 0
+    silent = [
+        name
+        for name, p in head.named_parameters()
+        if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0
+    ]
+    # Embeddings of horizons / history steps beyond 4 are unused here; their rows get zero
+    # gradient but the tables as a whole do get one.
+    assert silent == [], silent
+
+
+def test_loss_decreases_when_the_scene_decides_the_turn() -> None:
+    # Same history, but the feature maps say "turn left" or "turn right": constant velocity
+    # cannot fit this, the head must read the scene through cross-attention.
+    head = _head(2)
+    gen = torch.Generator().manual_seed(3)
+    b, f = 8, 3
+    turn = torch.where(torch.arange(b) % 2 == 0, 1.0, -1.0)  # +1 left, -1 right
+    features = torch.randn(b, f, head.cfg.feature_dim, 6, 6, generator=gen) * 0.1
+    features[:, :, 0] += turn[:, None, None, None]
+    ahead = torch.arange(1, f + 1, dtype=torch.float32) * 2.0
+    target = torch.stack([ahead.expand(b, f), turn[:, None] * 0.5 * ahead**2 / 2.0], dim=-1)
+    history = _straight_history(b)
+    optimizer = torch.optim.Adam(head.parameters(), lr=1e-2)
+    first = None
+    for _ in range(25):
+        optimizer.zero_grad()
+        _, losses = head(features, history, target)
+        losses["loss"].backward()
+        optimizer.step()
+        first = float(losses["loss"].detach()) if first is None else first
+    with torch.no_grad():
+        final = float(head(features, history, target)[1]["loss"])
+    assert first is not None and first > 1.0
+    assert final < 0.05 * first, (first, final)
+
+
+def test_bad_inputs_are_refused() -> None:
+    head = _head()
+    features = torch.randn(1, 2, head.cfg.feature_dim, 4, 4)
+    with pytest.raises(InputError, match="features"):
+        head(features[:, :, :3], _straight_history(1))
+    with pytest.raises(InputError, match="history_traj"):
+        head(features, torch.zeros(1, 4, 3))
+    with pytest.raises(InputError, match="history_traj"):
+        head(features, torch.zeros(1, 0, 2))
+    with pytest.raises(InputError, match="target_traj"):
+        head(features, _straight_history(1), torch.zeros(1, 3, 2))
+    with pytest.raises(InputError, match="horizons"):
+        head(torch.randn(1, 9, head.cfg.feature_dim, 4, 4), _straight_history(1))
