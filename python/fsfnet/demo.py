@@ -1,0 +1,210 @@
+"""``fsfnet demo``: the main job, end to end on the CPU, with no data to download.
+
+1. writes a small synthetic driving dataset into ``OUT/data`` (kept for the next run);
+2. trains the ``tiny`` preset through the three stages within a time budget;
+3. evaluates Copy-Paste, BEV-Flow, VQ-Mamba and FSF-Net on the held-out synthetic scenes;
+4. prints the table (Next-1..4, IoU, mIoU), writes ``results.json`` / ``results.csv``, the
+   Markdown tables and pictures into ``OUT`` and says where everything is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fsfnet.config import FSFNetConfig
+    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.evaluate.runner import Results
+    from fsfnet.train.trainer import FitResult
+
+METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
+# Share of the training budget per stage (the rest of --minutes goes to data and evaluation).
+STAGE_SHARES = {"tokenizer": 0.35, "predictor": 0.25, "fusion": 0.40}
+TRAIN_SHARE = 0.78
+# A 64 x 64 crop of the 200 x 200 Occ3D grid: small enough to train the three stages on two
+# CPU cores in minutes (the models work on any grid divisible by 4).
+DEMO_GRID = (64, 64, 16)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the options of ``fsfnet demo``."""
+    parser.add_argument("--out", type=Path, default=Path("fsfnet-demo"), help="output folder")
+    parser.add_argument(
+        "--minutes", type=float, default=10.0, help="wall-clock budget of the whole demo"
+    )
+    parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
+    parser.add_argument("--train-scenes", type=int, default=8, help="synthetic training scenes")
+    parser.add_argument("--val-scenes", type=int, default=2, help="held-out synthetic scenes")
+    parser.add_argument("--frames", type=int, default=30, help="frames per synthetic scene")
+    parser.add_argument(
+        "--grid",
+        type=int,
+        nargs=3,
+        default=list(DEMO_GRID),
+        metavar=("X", "Y", "Z"),
+        help="voxel grid, 0.4 m voxels (default 64 64 16: 25.6 m around the ego)",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pictures", type=int, default=2, help="samples to draw")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="PART.FIELD=VALUE",
+        help="override a field of the tiny preset (repeatable)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo; returns the exit status."""
+    from fsfnet.errors import InputError
+
+    if not args.minutes > 0:
+        raise InputError(f"--minutes must be > 0, got {args.minutes}")
+    for name in ("train_scenes", "val_scenes", "frames"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    started = time.perf_counter()
+    budget = args.minutes * 60.0
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+
+    cfg = _config(args)
+    data = _ensure_data(out / "data", cfg.data.grid, args)
+    print(f"data: {data} ({time.perf_counter() - started:.0f} s)")
+
+    trained = _train(cfg, data, out / "train", args.device, budget - _elapsed(started), budget)
+    checkpoint = trained["fusion"].best
+    print(f"training done ({time.perf_counter() - started:.0f} s); model: {checkpoint}")
+
+    assert checkpoint is not None
+    results = _evaluate(cfg, data, out, checkpoint, args)
+    print(
+        f"\n4D occupancy forecasting on {results.samples} held-out synthetic windows "
+        f"({results.protocol} protocol: IoU / mIoU in %, mIoU over classes 0..16, "
+        "absent classes count 100)"
+    )
+    print(compact_table(results))
+    print(f"\ndemo finished in {time.perf_counter() - started:.0f} s; everything is in {out}/:")
+    print("  results.json, results.csv, results.md   every score (per class, BEV, planning)")
+    print("  pictures/                                BEV and 3D pictures of forecasts")
+    print("  train/<stage>/best.pt, train/metrics.jsonl   checkpoints and the training log")
+    print("  data/                                    the synthetic dataset (Occ3D layout)")
+    grid = " ".join(map(str, cfg.data.grid))
+    print(
+        f"next: fsfnet eval --data {data} --grid {grid} --method copy,bevflow,vq-mamba,fsfnet "
+        f"--checkpoint {checkpoint}"
+    )
+    return 0
+
+
+def _elapsed(started: float) -> float:
+    return time.perf_counter() - started
+
+
+def _config(args: argparse.Namespace) -> FSFNetConfig:
+    from fsfnet.config import FSFNetConfig
+
+    overrides = [f"data.grid={list(args.grid)}"]
+    # the budget decides when each stage stops; the epochs only bound it from above
+    overrides += [f"train.{stage}_epochs=1000" for stage in STAGE_SHARES]
+    # validation while training is a progress check here; the evaluation comes after
+    overrides += ["train.val_batches=2", f"train.seed={args.seed}"]
+    return FSFNetConfig.preset("tiny").override(overrides + list(args.overrides))
+
+
+def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespace) -> Path:
+    """The synthetic dataset in ``root``, generated unless a complete one is already there."""
+    from fsfnet.data.synth import generate
+
+    marker = root / "demo-dataset.txt"
+    wanted = (
+        f"grid={list(grid)} train={args.train_scenes} val={args.val_scenes} "
+        f"frames={args.frames} seed={args.seed}\n"
+    )
+    if marker.is_file() and marker.read_text() == wanted:
+        return root
+    print(f"generating a synthetic dataset into {root} ...")
+    generate(
+        root,
+        scenes=args.train_scenes + args.val_scenes,
+        frames=args.frames,
+        seed=args.seed,
+        grid=grid,
+        split_val=args.val_scenes,
+    )
+    marker.write_text(wanted)
+    return root
+
+
+def _train(
+    cfg: FSFNetConfig, data: Path, out: Path, device: str, left_s: float, budget_s: float
+) -> dict[str, FitResult]:
+    from fsfnet.train.distributed import init_distributed
+    from fsfnet.train.stages import StageRun, run_stages
+
+    train_s = max(1.0, min(left_s - 0.2 * budget_s, TRAIN_SHARE * budget_s))
+    limits = {stage: share * train_s for stage, share in STAGE_SHARES.items()}
+    ctx = init_distributed(device)
+    print(
+        "training the tiny preset: "
+        + ", ".join(f"{s} {t:.0f} s" for s, t in limits.items())
+        + f" on {ctx.device}"
+    )
+    return run_stages(cfg, StageRun(data, out, time_limits=limits), ctx)
+
+
+def _evaluate(
+    cfg: FSFNetConfig, data: Path, out: Path, checkpoint: Path, args: argparse.Namespace
+) -> Results:
+    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.evaluate import report
+    from fsfnet.evaluate.methods import build_method
+    from fsfnet.evaluate.runner import evaluate
+
+    windows = OccWindows(data, "val", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
+    val = EveryOther(windows)
+    device = None if args.device == "auto" else args.device
+    methods = [build_method(name, str(checkpoint), device) for name in METHODS]
+    results = evaluate(val, methods, "occworld", batch_size=2, keep_examples=args.pictures)
+    report.write_results(results, out)
+    (out / "results.md").write_text(report.markdown(results))
+    if args.pictures:
+        from fsfnet import viz
+
+        viz.draw_examples(results.examples, out / "pictures")
+    return results
+
+
+class EveryOther:
+    """Every second window of a split: sliding windows overlap by all but one frame, so this
+    halves the evaluation time and keeps the scenes' variety."""
+
+    def __init__(self, windows: OccWindows) -> None:
+        self.windows = windows
+
+    def __len__(self) -> int:
+        return (len(self.windows) + 1) // 2
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        return self.windows[2 * index]
+
+
+def compact_table(results: Results) -> str:
+    """Markdown rows method x (IoU, mIoU at Next-1..F), the demo's headline table."""
+    from fsfnet.evaluate.methods import display_name
+
+    horizons = range(1, results.future + 1)
+    head = ["Method"] + [f"Next-{h} IoU" for h in horizons] + [f"Next-{h} mIoU" for h in horizons]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, report in results.methods.items():
+        ious = [f"{h.iou:.2f}" for h in report.horizons]
+        mious = [f"{h.miou:.2f}" for h in report.horizons]
+        lines.append("| " + " | ".join([display_name(name), *ious, *mious]) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,399 @@
+"""The three training stages of FSF-Net and the runner that chains them.
+
+1. ``tokenizer``: the VQ-Mamba tokenizer reconstructs windows of history + future frames (its
+   temporal Mamba is causal, so it learns to code frames in the context of their past).
+2. ``predictor``: the tokenizer is frozen; the U-Mamba predictor learns the tokenizer's codes
+   of the true future from the codes of the history. Codes are cached per window.
+3. ``fusion``: tokenizer and predictor are frozen; Quality Fusion learns to fuse the BEV-flow
+   forecast (deterministic, cached per window) with the VQ-Mamba forecast probabilities, and
+   the planning head learns the future ego trajectory (L2) from the fused features.
+
+Each stage starts from the best checkpoint of the one before (``OUT/<stage>/best.pt``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from fsfnet.config import FSFNetConfig
+from fsfnet.errors import CheckpointError
+from fsfnet.metrics import OccupancyMetrics
+from fsfnet.train.checkpoint import load_checkpoint, load_weights
+from fsfnet.train.config import STAGES
+from fsfnet.train.distributed import DistContext
+from fsfnet.train.trainer import FitResult, MetricsLog, Trainer
+
+if TYPE_CHECKING:
+    from fsfnet.models.fsfnet import FSFNet
+    from fsfnet.models.predictor import Predictor
+    from fsfnet.models.tokenizer import Tokenizer
+
+WindowKey = tuple[str, int]
+M = TypeVar("M", bound=nn.Module)
+
+
+# -- the modules DistributedDataParallel wraps: forward(**inputs) -> (output, losses) ------
+
+
+class TokenizerStep(nn.Module):
+    def __init__(self, tokenizer: nn.Module) -> None:
+        super().__init__()
+        self.tokenizer = tokenizer
+
+    def forward(self, frames: torch.Tensor) -> tuple[Any, dict[str, torch.Tensor]]:
+        return self.tokenizer(frames)
+
+
+class PredictorStep(nn.Module):
+    def __init__(self, predictor: nn.Module) -> None:
+        super().__init__()
+        self.predictor = predictor
+
+    def forward(
+        self, history_codes: torch.Tensor, future_codes: torch.Tensor
+    ) -> tuple[Any, dict[str, torch.Tensor]]:
+        return self.predictor(history_codes, future_codes)
+
+
+class FusionStep(nn.Module):
+    """Quality Fusion plus the planning head, trained together on the sum of their losses."""
+
+    def __init__(
+        self,
+        fusion: nn.Module,
+        planning: nn.Module,
+        planning_weight: float = 1.0,
+        planning_detach: bool = True,
+    ) -> None:
+        super().__init__()
+        self.fusion = fusion
+        self.planning = planning
+        self.planning_weight = planning_weight
+        self.planning_detach = planning_detach
+
+    def forward(
+        self,
+        bev_labels: torch.Tensor,
+        vq_probs: torch.Tensor,
+        target: torch.Tensor,
+        history_traj: torch.Tensor,
+        target_traj: torch.Tensor,
+    ) -> tuple[tuple[Any, torch.Tensor], dict[str, torch.Tensor]]:
+        fused, fusion_losses = self.fusion(bev_labels, vq_probs, target)
+        features = fused.features.detach() if self.planning_detach else fused.features
+        traj, planning_losses = self.planning(features, history_traj, target_traj)
+        losses = {f"fusion_{k}": v for k, v in fusion_losses.items() if k != "loss"}
+        losses.update({f"planning_{k}": v for k, v in planning_losses.items() if k != "loss"})
+        losses["fusion_loss"] = fusion_losses["loss"]
+        losses["planning_loss"] = planning_losses["loss"]
+        losses["loss"] = fusion_losses["loss"] + self.planning_weight * planning_losses["loss"]
+        return (fused, traj), losses
+
+
+# -- helpers --------------------------------------------------------------------------------
+
+
+def _labels(batch: dict[str, Any], key: str, device: torch.device) -> torch.Tensor:
+    """uint8 label volumes of the batch as int64 on ``device``."""
+    return torch.as_tensor(batch[key]).to(device=device, dtype=torch.long)
+
+
+def _keys(batch: dict[str, Any]) -> list[WindowKey]:
+    starts = batch["start"]
+    starts = starts.tolist() if isinstance(starts, torch.Tensor) else list(starts)
+    return [(str(s), int(t)) for s, t in zip(batch["scene"], starts, strict=True)]
+
+
+def _freeze(module: M) -> M:
+    module.eval()
+    module.requires_grad_(False)
+    return module
+
+
+def _scores(metrics: OccupancyMetrics, prefix: str = "") -> dict[str, float]:
+    """Mean IoU / mIoU over the horizons plus the per-horizon mIoU, keyed with ``prefix``."""
+    report = metrics.compute()
+    out = {
+        f"{prefix}iou": float(np.mean([h.iou for h in report.horizons])),
+        f"{prefix}miou": float(np.mean([h.miou for h in report.horizons])),
+    }
+    if len(report.horizons) > 1:
+        out.update({f"{prefix}miou_{h.horizon}": h.miou for h in report.horizons})
+    return out
+
+
+def _argmax_labels(logits: torch.Tensor) -> torch.Tensor:
+    """``(B, T, C, X, Y, Z)`` logits -> uint8 labels ``(B, T, X, Y, Z)``."""
+    return logits.argmax(dim=2).to(torch.uint8)
+
+
+# -- the stages -----------------------------------------------------------------------------
+
+
+class TokenizerStage:
+    """Stage 1: reconstruct whole windows (history + future frames) through the codebook."""
+
+    name = "tokenizer"
+
+    def __init__(self, model: FSFNet, device: torch.device) -> None:
+        self.device = device
+        self.module = TokenizerStep(model.tokenizer)
+
+    def _frames(self, batch: dict[str, Any]) -> torch.Tensor:
+        history = _labels(batch, "history", self.device)
+        future = _labels(batch, "future", self.device)
+        return torch.cat([history, future], dim=1)  # (B, H + F, X, Y, Z)
+
+    def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return {"frames": self._frames(batch)}
+
+    def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
+        metrics: OccupancyMetrics | None = None
+        losses: list[float] = []
+        for batch in batches:
+            frames = self._frames(batch)
+            logits, loss = module(frames)
+            losses.append(float(loss["loss"]))
+            if metrics is None:
+                metrics = OccupancyMetrics(horizons=1)
+            pred = _argmax_labels(logits.float())
+            metrics.update(
+                pred.flatten(0, 1)[:, None], frames.to(torch.uint8).flatten(0, 1)[:, None]
+            )
+        if metrics is None:
+            return {}
+        return {"loss": float(np.mean(losses)), **_scores(metrics)}
+
+
+class PredictorStage:
+    """Stage 2: future codes from history codes, against the frozen tokenizer's codes."""
+
+    name = "predictor"
+
+    def __init__(self, model: FSFNet, device: torch.device) -> None:
+        self.device = device
+        self.tokenizer: Tokenizer = _freeze(model.tokenizer)
+        self.predictor: Predictor = model.predictor
+        self.module = PredictorStep(model.predictor)
+        self._codes: dict[WindowKey, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def begin(self) -> None:
+        """On a fresh start: the code embeddings start from the trained tokenizer codebook."""
+        self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
+
+    @torch.no_grad()
+    def _window_codes(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = _keys(batch)
+        missing = [i for i, k in enumerate(keys) if k not in self._codes]
+        if missing:
+            history = _labels(batch, "history", self.device)[missing]
+            future = _labels(batch, "future", self.device)[missing]
+            # the temporal Mamba is causal: one pass gives the history the codes it gets
+            # alone and the future the codes it gets in context (the predictor's targets)
+            codes = self.tokenizer.encode(torch.cat([history, future], dim=1)).to(
+                "cpu", torch.int32
+            )
+            h = history.shape[1]
+            for j, i in enumerate(missing):
+                self._codes[keys[i]] = (codes[j, :h], codes[j, h:])
+        history_codes = torch.stack([self._codes[k][0] for k in keys]).to(self.device).long()
+        future_codes = torch.stack([self._codes[k][1] for k in keys]).to(self.device).long()
+        return history_codes, future_codes  # (B, H, h, w), (B, F, h, w)
+
+    def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
+        history_codes, future_codes = self._window_codes(batch)
+        return {"history_codes": history_codes, "future_codes": future_codes}
+
+    def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
+        metrics: OccupancyMetrics | None = None
+        losses: list[float] = []
+        accuracy: list[float] = []
+        for batch in batches:
+            history_codes, future_codes = self._window_codes(batch)
+            logits, loss = module(history_codes, future_codes)
+            losses.append(float(loss["loss"]))
+            codes = logits.argmax(dim=2)  # (B, F, h, w)
+            accuracy.append(float((codes == future_codes).float().mean()))
+            pred = _argmax_labels(self.tokenizer.decode(codes).float())
+            future = torch.as_tensor(batch["future"])
+            if metrics is None:
+                metrics = OccupancyMetrics(horizons=future.shape[1])
+            metrics.update(pred, future.to(self.device))
+        if metrics is None:
+            return {}
+        scores = _scores(metrics)
+        return {"loss": float(np.mean(losses)), "code_accuracy": float(np.mean(accuracy)), **scores}
+
+
+class FusionStage:
+    """Stage 3: Quality Fusion of the BEV-flow and VQ-Mamba forecasts, and the planning head."""
+
+    name = "fusion"
+
+    def __init__(self, model: FSFNet, device: torch.device) -> None:
+        self.device = device
+        self.tokenizer: Tokenizer = _freeze(model.tokenizer)
+        self.predictor: Predictor = _freeze(model.predictor)
+        train = model.cfg.train
+        self.module = FusionStep(
+            model.fusion, model.planning, train.planning_weight, train.planning_detach
+        )
+        self._bev: dict[WindowKey, np.ndarray] = {}
+        self._codes: dict[WindowKey, torch.Tensor] = {}
+
+    def _bev_forecast(self, batch: dict[str, Any]) -> torch.Tensor:
+        from fsfnet import bevflow
+
+        keys = _keys(batch)
+        missing = [i for i, k in enumerate(keys) if k not in self._bev]
+        if missing:
+            history = torch.as_tensor(batch["history"])[missing].numpy()
+            steps = int(torch.as_tensor(batch["future"]).shape[1])
+            forecast = bevflow.forecast(np.ascontiguousarray(history), steps=steps)
+            for j, i in enumerate(missing):
+                self._bev[keys[i]] = forecast[j]
+        stacked = np.stack([self._bev[k] for k in keys])  # (B, F, X, Y, Z) uint8
+        return torch.from_numpy(stacked).to(self.device).long()
+
+    @torch.no_grad()
+    def _vq_probs(self, batch: dict[str, Any]) -> torch.Tensor:
+        """VQ-Mamba's forecast (B, F, 18, X, Y, Z), as ``FSFNet.vq_forecast``; the predicted
+        codes are cached per window, so a window seen again only pays for the decoding."""
+        keys = _keys(batch)
+        missing = [i for i, k in enumerate(keys) if k not in self._codes]
+        if missing:
+            history = _labels(batch, "history", self.device)[missing]
+            codes = self.predictor.predict(self.tokenizer.encode(history)).to("cpu", torch.int32)
+            for j, i in enumerate(missing):
+                self._codes[keys[i]] = codes[j]
+        codes = torch.stack([self._codes[k] for k in keys]).to(self.device).long()
+        return torch.softmax(self.tokenizer.decode(codes).float(), dim=2)
+
+    def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "bev_labels": self._bev_forecast(batch),
+            "vq_probs": self._vq_probs(batch),
+            "target": _labels(batch, "future", self.device),
+            "history_traj": torch.as_tensor(batch["history_traj"]).to(self.device).float(),
+            "target_traj": torch.as_tensor(batch["future_traj"]).to(self.device).float(),
+        }
+
+    def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
+        fused_m: OccupancyMetrics | None = None
+        bev_m = vq_m = fused_m
+        losses: list[float] = []
+        l2: list[float] = []
+        for batch in batches:
+            inputs = self.inputs(batch)
+            (fused, traj), loss = module(**inputs)
+            losses.append(float(loss["loss"]))
+            l2.append(float((traj.float() - inputs["target_traj"]).norm(dim=-1).mean()))
+            future = inputs["target"].to(torch.uint8)
+            if fused_m is None:
+                fused_m, bev_m, vq_m = (OccupancyMetrics(horizons=future.shape[1]) for _ in "abc")
+            assert bev_m is not None and vq_m is not None
+            fused_m.update(_argmax_labels(fused.logits.float()), future)
+            bev_m.update(inputs["bev_labels"].to(torch.uint8), future)
+            vq_m.update(_argmax_labels(inputs["vq_probs"].float()), future)
+        if fused_m is None or bev_m is None or vq_m is None:
+            return {}
+        return {
+            "loss": float(np.mean(losses)),
+            "planning_l2": float(np.mean(l2)),
+            **_scores(fused_m),
+            **_scores(bev_m, "bevflow_"),
+            **_scores(vq_m, "vq_"),
+        }
+
+
+STAGE_TYPES: dict[str, Any] = {
+    "tokenizer": TokenizerStage,
+    "predictor": PredictorStage,
+    "fusion": FusionStage,
+}
+
+
+# -- the runner -----------------------------------------------------------------------------
+
+
+@dataclass
+class StageRun:
+    """What ``run_stages`` needs besides the config."""
+
+    data: Path
+    out: Path
+    stages: tuple[str, ...] = STAGES
+    resume: bool = False
+    time_limits: dict[str, float] | None = None  # seconds per stage, for the demo
+
+
+def previous_checkpoint(out: Path, stage: str) -> Path | None:
+    """The checkpoint a stage starts from: the best one of the stage before (None for the first)."""
+    index = STAGES.index(stage)
+    if index == 0:
+        return None
+    return out / STAGES[index - 1] / "best.pt"
+
+
+def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, FitResult]:
+    """Train the named stages in order into ``run.out``; return each stage's result."""
+    from fsfnet.data.loader import WindowDataset, collate
+    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.models.fsfnet import FSFNet
+
+    cfg.train.check()
+    torch.manual_seed(cfg.train.seed)
+    if ctx.is_main:
+        run.out.mkdir(parents=True, exist_ok=True)
+        cfg.save(run.out / "config.json")
+    log = MetricsLog(run.out / "metrics.jsonl" if ctx.is_main else None)
+    h, f, grid = cfg.data.history, cfg.data.future, cfg.data.grid
+    train_set = WindowDataset(OccWindows(run.data, "train", h, f, grid=grid))  # type: ignore[arg-type]
+    val_set = WindowDataset(OccWindows(run.data, "val", h, f, grid=grid))  # type: ignore[arg-type]
+    loader_args = {
+        "batch_size": cfg.train.batch_size,
+        "num_workers": cfg.train.workers,
+        "collate_fn": collate,
+        "persistent_workers": cfg.train.workers > 0,
+    }
+    train_loader = torch.utils.data.DataLoader(
+        train_set,
+        sampler=ctx.sampler(train_set, shuffle=True, seed=cfg.train.seed),
+        drop_last=len(train_set) >= cfg.train.batch_size * ctx.world_size,
+        **loader_args,  # type: ignore[arg-type]
+    )
+    val_loader = torch.utils.data.DataLoader(val_set, shuffle=False, **loader_args)  # type: ignore[arg-type]
+
+    results: dict[str, FitResult] = {}
+    for stage_name in run.stages:
+        model = FSFNet(cfg).to(ctx.device)
+        stage_dir = run.out / stage_name
+        trainer_args = (model, cfg.to_dict(), cfg.train, ctx, stage_dir, log)
+        resume_from = stage_dir / "last.pt"
+        if run.resume and resume_from.exists():
+            stage = STAGE_TYPES[stage_name](model, ctx.device)
+            trainer = Trainer(stage, *trainer_args)
+            trainer.resume(resume_from)
+        else:
+            start = previous_checkpoint(run.out, stage_name)
+            if start is not None:
+                if not start.exists():
+                    raise CheckpointError(
+                        f"stage {stage_name!r} starts from {start}, which does not exist: "
+                        f"train the {STAGES[STAGES.index(stage_name) - 1]!r} stage first"
+                    )
+                load_weights(model, load_checkpoint(start), start)
+            stage = STAGE_TYPES[stage_name](model, ctx.device)
+            if hasattr(stage, "begin"):
+                stage.begin()
+            trainer = Trainer(stage, *trainer_args)
+        limit = (run.time_limits or {}).get(stage_name)
+        results[stage_name] = trainer.fit(train_loader, val_loader, time_limit_s=limit)
+    return results

@@ -1,0 +1,353 @@
+"""The generic training loop shared by the three stages.
+
+A :class:`Stage` says what is trained (``module``, whose ``forward(**inputs)`` returns
+``(output, losses)``), how a loader batch becomes its inputs (moving to the device and
+running the frozen parts) and how it is validated. :class:`Trainer` does the rest: AdamW
+with a warm-up + cosine schedule, gradient clipping, mixed precision on CUDA,
+DistributedDataParallel, a progress bar, the JSONL metrics log and the checkpoints
+(``epoch-NNN.pt`` per validated epoch, ``best.pt`` by validation mIoU, ``last.pt``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from fsfnet.errors import CheckpointError
+from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from fsfnet.train.config import TrainConfig
+from fsfnet.train.distributed import DistContext, unwrap
+
+CALIBRATION_STEPS = 3  # steps timed before a time-limited run starts planning its length
+VALIDATION_SHARE = 0.15  # part of a time budget kept for validation and checkpoints
+
+
+class Stage(Protocol):
+    """One training stage, as the trainer sees it."""
+
+    name: str
+    module: nn.Module  # the trained part; forward(**inputs) -> (output, {"loss": ...})
+
+    def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """The module's keyword inputs for a loader batch, on the device."""
+        ...
+
+    def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
+        """Validation metrics (``iou``, ``miou`` in percent, ``loss``, ...) over ``batches``."""
+        ...
+
+
+class MetricsLog:
+    """Appends one JSON object per line; ``None`` path (other ranks) writes nothing."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, record: dict[str, Any]) -> None:
+        if self.path is None:
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps({"time": round(time.time(), 3), **record}) + "\n")
+
+
+@dataclass
+class _Plan:
+    """Optimizer steps the schedule spans; a time-limited run may shorten it."""
+
+    total: int
+    warmup: int
+    schedule: str
+    min_ratio: float
+
+    def factor(self, step: int) -> float:
+        warmup = min(self.warmup, self.total // 10)  # a short stage keeps most steps at peak
+        if warmup > 0 and step < warmup:
+            return (step + 1) / warmup
+        if self.schedule == "constant":
+            return 1.0
+        span = max(1, self.total - warmup)
+        progress = min(1.0, (step - warmup) / span)
+        return self.min_ratio + (1 - self.min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+@dataclass
+class FitResult:
+    """What a stage run produced."""
+
+    best: Path | None
+    last: Path | None
+    step: int
+    epoch: int
+    metrics: dict[str, float] = field(default_factory=dict)
+    model: nn.Module | None = None  # the trained model (the whole FSFNet), in memory
+
+
+class Trainer:
+    """Trains ``stage.module`` and checkpoints ``model`` (the whole FSFNet) into ``out_dir``."""
+
+    def __init__(
+        self,
+        stage: Stage,
+        model: nn.Module,
+        config: dict[str, Any],
+        train_cfg: TrainConfig,
+        ctx: DistContext,
+        out_dir: Path,
+        log: MetricsLog,
+    ) -> None:
+        self.stage = stage
+        self.model = model
+        self.config = config
+        self.cfg = train_cfg
+        self.ctx = ctx
+        self.out_dir = out_dir
+        self.log = log
+        self.epochs = train_cfg.epochs(stage.name)
+        self.max_steps = train_cfg.steps(stage.name)
+        self.module = ctx.wrap(stage.module)
+        params = [p for p in stage.module.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(
+            params, lr=train_cfg.lr(stage.name), weight_decay=train_cfg.weight_decay
+        )
+        self.plan = _Plan(1, train_cfg.warmup_steps, train_cfg.schedule, train_cfg.min_lr_ratio)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.plan.factor)
+        use_amp = train_cfg.amp and ctx.device.type == "cuda"
+        bf16 = use_amp and torch.cuda.is_bf16_supported()
+        self.amp_dtype = torch.bfloat16 if bf16 else torch.float16
+        self.use_amp = use_amp
+        self.scaler = torch.amp.GradScaler("cuda", enabled=use_amp and not bf16)
+        self.step = 0
+        self.epoch = 0
+        self.best_score: float | None = None
+
+    # -- public ---------------------------------------------------------------------------
+
+    def resume(self, path: Path) -> None:
+        """Continue from a checkpoint of this stage: weights, optimizer, schedule, counters."""
+        payload = load_checkpoint(path)
+        if payload["stage"] != self.stage.name:
+            raise CheckpointError(
+                f"cannot resume stage {self.stage.name!r} from {path} (stage {payload['stage']!r})"
+            )
+        load_weights(self.model, payload, path)
+        if payload["optimizer"] is not None:
+            self.optimizer.load_state_dict(payload["optimizer"])
+        if payload["scheduler"] is not None:
+            self.scheduler.load_state_dict(payload["scheduler"])
+        self.step = int(payload["step"])
+        self.epoch = int(payload["epoch"])
+        extra = payload.get("extra", {})
+        self.best_score = extra.get("best_score")
+        if "torch_rng" in extra:  # random voxel subsets, code restarts: continue the same stream
+            torch.set_rng_state(extra["torch_rng"])
+
+    def fit(
+        self,
+        train_loader: Any,
+        val_loader: Any | None,
+        *,
+        time_limit_s: float | None = None,
+    ) -> FitResult:
+        """Train until the stage's epochs (or steps, or time) are spent; return the checkpoints."""
+        per_epoch = max(1, len(train_loader))
+        total = self.epochs * per_epoch
+        configured = min(total, self.max_steps) if self.max_steps else total
+        self.plan.total = configured
+        started = time.perf_counter()
+        metrics: dict[str, float] = {}
+        existing = self.out_dir / "last.pt"
+        last: Path | None = existing if self._done() and existing.exists() else None
+        bar = tqdm(
+            total=self.plan.total,
+            initial=self.step,
+            desc=self.stage.name,
+            unit="step",
+            disable=None if self.ctx.is_main else True,
+            dynamic_ncols=True,
+        )
+        done_at: list[float] = []  # when each step of this run ended
+        while not self._done():
+            sampler = getattr(train_loader, "sampler", None)
+            if sampler is not None and hasattr(sampler, "set_epoch"):
+                sampler.set_epoch(self.epoch)
+            for batch in train_loader:
+                tick = time.perf_counter()
+                losses, samples = self._train_step(batch)
+                done_at.append(time.perf_counter())
+                seconds = done_at[-1] - tick
+                rate = samples * self.ctx.world_size / max(seconds, 1e-9)
+                bar.update(1)
+                bar.set_postfix(loss=f"{losses['loss']:.4f}", samples_s=f"{rate:.2f}")
+                if self.step % self.cfg.log_every == 0 or self.step == self.plan.total:
+                    self._log_train(losses, rate)
+                if time_limit_s is not None and len(done_at) > CALIBRATION_STEPS:
+                    self._plan_for_time(done_at, time_limit_s, started, configured)
+                    bar.total = self.plan.total
+                if self._done() or self._out_of_time(time_limit_s, started):
+                    break
+            self.epoch += 1
+            out_of_time = self._out_of_time(time_limit_s, started)
+            if out_of_time:
+                self.plan.total = self.step  # what was reached is the whole run
+            if self.epoch % self.cfg.val_every == 0 or self._done():
+                metrics = self._validate(val_loader)
+                last = self._checkpoint(metrics)
+        bar.close()
+        if last is None:  # nothing to train (0 epochs): still hand the next stage a checkpoint
+            last = self._checkpoint(self._validate(val_loader))
+        best = self.out_dir / "best.pt"
+        return FitResult(
+            best=best if self.ctx.is_main else None,
+            last=last if self.ctx.is_main else None,
+            step=self.step,
+            epoch=self.epoch,
+            metrics=metrics,
+            model=self.model,
+        )
+
+    # -- one step -------------------------------------------------------------------------
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if not self.use_amp:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type="cuda", dtype=self.amp_dtype)
+
+    def _train_step(self, batch: dict[str, Any]) -> tuple[dict[str, float], int]:
+        self.module.train()
+        inputs = self.stage.inputs(batch)
+        samples = _batch_size(batch)
+        with self._autocast():
+            _, losses = self.module(**inputs)
+        loss = losses["loss"]
+        if not torch.isfinite(loss.detach()):
+            raise FloatingPointError(
+                f"{self.stage.name} loss is {loss.item()} at step {self.step}; "
+                f"lower train.{self.stage.name}_lr or enable train.grad_clip"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.cfg.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            params = [p for p in self.stage.module.parameters() if p.requires_grad]
+            torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.step += 1
+        return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}, samples
+
+    # -- bookkeeping ----------------------------------------------------------------------
+
+    def _done(self) -> bool:
+        return self.step >= self.plan.total
+
+    @staticmethod
+    def _out_of_time(limit: float | None, started: float) -> bool:
+        return limit is not None and time.perf_counter() - started >= limit
+
+    def _plan_for_time(
+        self, done_at: list[float], limit: float, started: float, configured: int
+    ) -> None:
+        """Shorten the schedule to the steps the rest of the time budget affords.
+
+        The pace is measured from the end of the first step (which pays for warm-up) to now,
+        loading and logging included, and re-measured at every step.
+        """
+        per_step = (done_at[-1] - done_at[0]) / (len(done_at) - 1)
+        remaining = limit * (1 - VALIDATION_SHARE) - (done_at[-1] - started)
+        affordable = self.step + max(0, int(remaining / max(per_step, 1e-9)))
+        self.plan.total = max(self.step, min(configured, affordable))
+
+    def _log_train(self, losses: dict[str, float], rate: float) -> None:
+        self.log.write(
+            {
+                "stage": self.stage.name,
+                "split": "train",
+                "step": self.step,
+                "epoch": self.epoch + 1,  # 1-based, as in the validation lines
+                "lr": self.optimizer.param_groups[0]["lr"],
+                "samples_per_s": round(rate, 3),
+                **losses,
+            }
+        )
+
+    def _validate(self, val_loader: Any | None) -> dict[str, float]:
+        metrics: dict[str, float] = {}
+        if val_loader is not None and self.ctx.is_main:
+            module = unwrap(self.module)
+            module.eval()
+            with torch.no_grad(), self._autocast():
+                metrics = self.stage.validate(module, _limit(val_loader, self.cfg.val_batches))
+            self.log.write(
+                {
+                    "stage": self.stage.name,
+                    "split": "val",
+                    "step": self.step,
+                    "epoch": self.epoch,
+                    **metrics,
+                }
+            )
+        self.ctx.barrier()
+        return metrics
+
+    def _checkpoint(self, metrics: dict[str, float]) -> Path:
+        last = self.out_dir / "last.pt"
+        if self.ctx.is_main:
+            score = _score(metrics)
+            improved = self.best_score is None or (score is not None and score > self.best_score)
+            if improved and score is not None:
+                self.best_score = score
+            state: dict[str, Any] = {
+                "model": self.model,
+                "config": self.config,
+                "stage": self.stage.name,
+                "step": self.step,
+                "epoch": self.epoch,
+                "optimizer": self.optimizer,
+                "scheduler": self.scheduler,
+                "metrics": metrics,
+                "extra": {
+                    "total_steps": self.plan.total,
+                    "best_score": self.best_score,
+                    "torch_rng": torch.get_rng_state(),
+                },
+            }
+            save_checkpoint(self.out_dir / f"epoch-{self.epoch:03d}.pt", **state)
+            save_checkpoint(last, **state)
+            if improved or not (self.out_dir / "best.pt").exists():
+                save_checkpoint(self.out_dir / "best.pt", **state)
+        self.ctx.barrier()
+        return last
+
+
+def _score(metrics: dict[str, float]) -> float | None:
+    """Higher is better: validation mIoU, else minus the validation loss."""
+    if "miou" in metrics:
+        return float(metrics["miou"])
+    if "loss" in metrics:
+        return -float(metrics["loss"])
+    return None
+
+
+def _limit(loader: Iterable[Any], batches: int) -> Iterator[Any]:
+    for i, batch in enumerate(loader):
+        if batches and i >= batches:
+            return
+        yield batch
+
+
+def _batch_size(batch: dict[str, Any]) -> int:
+    history = batch.get("history")
+    return int(history.shape[0]) if history is not None else 1

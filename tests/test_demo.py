@@ -1,0 +1,55 @@
+"""``fsfnet demo`` end to end with a tiny budget and grid."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fsfnet.cli import build_parser, main
+from fsfnet.demo import _ensure_data
+
+GRID = (32, 32, 16)
+
+METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
+
+
+def test_demo_writes_table_results_and_pictures(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--minutes", "0.15", "--grid", "32", "32", "16"]
+    args += ["--train-scenes", "1", "--val-scenes", "1", "--frames", "9", "--pictures", "1"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    for name in ("Copy-Paste", "BEV-Flow", "VQ-Mamba", "FSF-Net", "Next-4 mIoU"):
+        assert name in printed
+    assert str(out) in printed  # says where everything is
+
+    results = json.loads((out / "results.json").read_text())
+    assert (results["history"], results["future"], results["samples"]) == (4, 4, 1)
+    assert set(results["methods"]) == set(METHODS)
+    for rows in results["methods"].values():
+        assert [r["horizon"] for r in rows] == [1, 2, 3, 4]
+        assert all(0 <= r["iou"] <= 100 and 0 <= r["miou"] <= 100 for r in rows)
+    # the printed table holds the numbers of results.json
+    fsfnet_row = next(line for line in printed.splitlines() if line.startswith("| FSF-Net"))
+    cells = [float(c) for c in fsfnet_row.strip("|").split("|")[1:]]
+    expected = [r["iou"] for r in results["methods"]["fsfnet"]]
+    expected += [r["miou"] for r in results["methods"]["fsfnet"]]
+    assert cells == pytest.approx(expected, abs=0.006)
+    assert "fsfnet" in results["planning"]
+
+    assert (out / "results.csv").stat().st_size > 0
+    assert list((out / "pictures").glob("*.png"))
+    for stage in ("tokenizer", "predictor", "fusion"):
+        assert (out / "train" / stage / "best.pt").is_file()
+    assert (out / "train" / "metrics.jsonl").is_file()
+
+    # a second run reuses the dataset instead of writing it again
+    stamp = (out / "data" / "demo-dataset.txt").stat().st_mtime_ns
+    parsed = build_parser().parse_args(args)
+    assert _ensure_data(out / "data", GRID, parsed) == out / "data"
+    assert (out / "data" / "demo-dataset.txt").stat().st_mtime_ns == stamp
+    assert "generating" not in capsys.readouterr().out

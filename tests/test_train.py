@@ -1,0 +1,222 @@
+"""Three-stage training through the CLI on a tiny synthetic dataset (32 x 32 x 16 grid)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fsfnet.cli import main
+from fsfnet.config import FSFNetConfig
+from fsfnet.data.occ3d import OccWindows
+from fsfnet.data.synth import generate
+from fsfnet.models.fsfnet import FSFNet
+from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from fsfnet.train.trainer import _Plan
+
+GRID = (32, 32, 16)
+SMALL = [
+    "--preset",
+    "tiny",
+    "--set",
+    f"data.grid={list(GRID)}",
+    "--set",
+    "train.val_batches=1",
+    "--set",
+    "train.log_every=1",
+    "--device",
+    "cpu",
+]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # one training scene of 9 frames (2 windows: 1 step per epoch at batch 2), one val scene
+    root = tmp_path_factory.mktemp("synth")
+    return generate(root, scenes=2, frames=9, seed=3, grid=GRID, split_val=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    steps = [f"train.{s}_steps=2" for s in ("tokenizer", "predictor", "fusion")]
+    args = ["train", "--data", str(dataset), "--stage", "all", "--out", str(out), *SMALL]
+    for item in steps:
+        args += ["--set", item]
+    assert main(args) == 0
+    return out
+
+
+def _config() -> FSFNetConfig:
+    return FSFNetConfig.preset("tiny").override([f"data.grid={list(GRID)}"])
+
+
+def _log(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def _part(state: dict[str, torch.Tensor], part: str) -> dict[str, torch.Tensor]:
+    """The entries of one part (``tokenizer``, ``predictor``, ``fusion``, ``planning``)."""
+    prefix = _prefixes()[part]
+    return {k: v for k, v in state.items() if k.startswith(prefix + ".")}
+
+
+@functools.cache
+def _prefixes() -> dict[str, str]:
+    model = FSFNet(_config())
+    names = {id(module): name for name, module in model.named_modules()}
+    return {
+        part: names[id(getattr(model, part))]
+        for part in ("tokenizer", "predictor", "fusion", "planning")
+    }
+
+
+def _same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
+    log = _log(trained)
+    for stage in ("tokenizer", "predictor", "fusion"):
+        train = [r for r in log if r["stage"] == stage and r["split"] == "train"]
+        val = [r for r in log if r["stage"] == stage and r["split"] == "val"]
+        assert [r["step"] for r in train] == [1, 2]
+        assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train)
+        assert [r["step"] for r in val] == [1, 2]  # every epoch
+        assert all(0 <= r["miou"] <= 100 and 0 <= r["iou"] <= 100 for r in val)
+        payload = load_checkpoint(trained / stage / "last.pt")
+        assert (payload["stage"], payload["step"], payload["epoch"]) == (stage, 2, 2)
+        assert payload["optimizer"] is not None and payload["scheduler"] is not None
+        config = FSFNetConfig.from_dict(payload["config"])
+        assert config.data == _config().data and config.tokenizer == _config().tokenizer
+        assert config.train.fusion_steps == 2
+    fusion_val = next(r for r in log if r["stage"] == "fusion" and r["split"] == "val")
+    assert {"bevflow_miou", "vq_miou", "planning_l2"} <= fusion_val.keys()
+
+
+def test_each_stage_starts_from_the_previous_one(trained: Path) -> None:
+    tokenizer = load_checkpoint(trained / "tokenizer" / "best.pt")["model"]
+    predictor = load_checkpoint(trained / "predictor" / "best.pt")["model"]
+    fusion = load_checkpoint(trained / "fusion" / "best.pt")["model"]
+    torch.manual_seed(_config().train.seed)  # the initialisation run_stages starts from
+    fresh = FSFNet(_config()).state_dict()
+    assert not _same(_part(tokenizer, "tokenizer"), _part(fresh, "tokenizer"))  # trained
+    assert _same(_part(predictor, "tokenizer"), _part(tokenizer, "tokenizer"))  # frozen
+    assert not _same(_part(predictor, "predictor"), _part(tokenizer, "predictor"))
+    assert _same(_part(fusion, "tokenizer"), _part(tokenizer, "tokenizer"))
+    assert _same(_part(fusion, "predictor"), _part(predictor, "predictor"))
+    assert not _same(_part(fusion, "fusion"), _part(predictor, "fusion"))
+    assert not _same(_part(fusion, "planning"), _part(predictor, "planning"))
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(
+    trained: Path, dataset: Path, tmp_path: Path
+) -> None:
+    sample = OccWindows(dataset, "val", grid=GRID)[0]
+    path = trained / "fusion" / "best.pt"
+    model = FSFNet.load(path, "cpu")
+    labels, traj = model.forecast(
+        sample["history"], return_traj=True, history_traj=sample["history_traj"]
+    )
+    payload = load_checkpoint(path)
+    copy = tmp_path / "copy.pt"
+    save_checkpoint(copy, model=model, config=payload["config"], stage="fusion", step=2, epoch=1)
+    again = FSFNet(_config())
+    load_weights(again, load_checkpoint(copy), copy)
+    labels2, traj2 = again.forecast(
+        sample["history"], return_traj=True, history_traj=sample["history_traj"]
+    )
+    np.testing.assert_array_equal(labels, labels2)
+    np.testing.assert_array_equal(traj, traj2)
+    history = torch.from_numpy(sample["history"][None]).long()
+    with torch.no_grad():
+        trained_probs = again.vq_forecast(history)
+        torch.manual_seed(0)
+        fresh_probs = FSFNet(_config()).vq_forecast(history)
+    assert torch.equal(trained_probs, model.vq_forecast(history))
+    assert not torch.allclose(trained_probs, fresh_probs)  # the weights matter
+
+
+def test_resume_continues_the_step_count_exactly(dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["train", "--data", str(dataset), "--stage", "tokenizer", "--out", str(out), *SMALL]
+    args += ["--set", "train.tokenizer_epochs=2", "--set", "train.warmup_steps=0"]
+    assert main(args) == 0
+    stage = out / "tokenizer"
+    uninterrupted = load_checkpoint(stage / "last.pt")
+    assert uninterrupted["step"] == 2
+    # as if the run had died during epoch 2: its last checkpoint is the one of epoch 1
+    shutil.copy(stage / "epoch-001.pt", stage / "last.pt")
+    halfway = load_checkpoint(stage / "epoch-001.pt")["model"]
+    lines_before = len(_log(out))
+    assert main([*args, "--resume"]) == 0
+    resumed = load_checkpoint(stage / "last.pt")
+    assert (resumed["step"], resumed["epoch"]) == (2, 2)
+    new = [r for r in _log(out)[lines_before:] if r["split"] == "train"]
+    assert [r["step"] for r in new] == [2]
+    # CPU kernels are not bit-reproducible (threaded reductions: two fresh runs differ by
+    # ~1e-5), so "the same run" means far closer than the last epoch's own change
+    final = uninterrupted["model"]
+    floats = [k for k, v in final.items() if v.is_floating_point()]
+    gap = max(float((resumed["model"][k] - final[k]).abs().max()) for k in floats)
+    moved = max(float((halfway[k] - final[k]).abs().max()) for k in floats)
+    assert gap < 1e-3 and gap < moved / 10, (gap, moved)
+    exact = [k for k, v in final.items() if not v.is_floating_point()]
+    assert all(torch.equal(resumed["model"][k], final[k]) for k in exact)
+
+
+def test_fusion_without_earlier_stages_is_a_clear_error(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--data", str(dataset), "--stage", "fusion", "--out", str(tmp_path), *SMALL]
+    assert main(args) == 2
+    assert "train the 'predictor' stage first" in capsys.readouterr().err
+
+
+def test_bad_training_settings_are_input_errors(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--data", str(dataset), "--out", str(tmp_path), *SMALL]
+    assert main([*args, "--set", "train.schedule=linear"]) == 2
+    assert "train.schedule" in capsys.readouterr().err
+    assert main([*args, "--set", "train.nonsense=1"]) == 2
+
+
+def test_warmup_cosine_schedule_by_hand() -> None:
+    plan = _Plan(total=20, warmup=2, schedule="cosine", min_ratio=0.0)
+    assert [plan.factor(s) for s in (0, 1)] == [0.5, 1.0]
+    assert plan.factor(2) == pytest.approx(1.0)
+    assert plan.factor(11) == pytest.approx(0.5)  # half way through the decay: cos(pi/2)
+    assert plan.factor(20) == pytest.approx(0.0)
+    short = _Plan(total=10, warmup=100, schedule="cosine", min_ratio=0.1)
+    assert short.factor(0) == 1.0  # warm-up capped at a tenth of the steps (here: 1)
+    assert short.factor(10) == pytest.approx(0.1)
+    constant = _Plan(total=10, warmup=0, schedule="constant", min_ratio=0.0)
+    assert constant.factor(7) == 1.0
+
+
+def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset: Path) -> None:
+    from fsfnet import bevflow
+    from fsfnet.data.loader import collate
+    from fsfnet.train.stages import FusionStage
+
+    model = FSFNet.load(trained / "predictor" / "best.pt", "cpu")
+    windows = OccWindows(dataset, "train", grid=GRID)
+    batch = collate([windows[0], windows[1]])
+    stage = FusionStage(model, torch.device("cpu"))
+    for _ in range(2):  # computed, then from the per-window caches
+        inputs = stage.inputs(batch)
+        with torch.no_grad():
+            expected = model.vq_forecast(batch["history"].long())
+        assert torch.equal(inputs["vq_probs"], expected)
+        bev = bevflow.forecast(batch["history"].numpy(), steps=4)
+        np.testing.assert_array_equal(inputs["bev_labels"].numpy(), bev)
+        assert torch.equal(inputs["target"], batch["future"].long())
+    assert not any(p.requires_grad for p in model.tokenizer.parameters())
+    assert all(p.requires_grad for p in stage.module.parameters())
