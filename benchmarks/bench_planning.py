@@ -1,0 +1,56 @@
+"""Planning on the synthetic validation split: FSF-Net's planning head against the
+constant-velocity baseline (L2 and collision rate, paper Table 6 protocol).
+
+    python benchmarks/bench_planning.py                      # trains with `fsfnet demo` first
+    python benchmarks/bench_planning.py --checkpoint CKPT --data DIR
+
+Without ``--checkpoint`` it runs ``fsfnet demo --out DEMO`` (about 10 minutes on 2 cores)
+unless DEMO already holds a trained model, then scores every validation window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--demo", type=Path, default=Path("fsfnet-demo"))
+    parser.add_argument("--checkpoint", type=Path, help="a trained FSF-Net checkpoint")
+    parser.add_argument("--data", type=Path, help="dataset of the checkpoint (default: demo's)")
+    parser.add_argument("--axis-aligned-box", action="store_true", help="the references' box")
+    args = parser.parse_args()
+
+    from fsfnet.cli import main as cli
+    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.evaluate import report
+    from fsfnet.evaluate.methods import build_method
+    from fsfnet.evaluate.runner import evaluate
+    from fsfnet.models.fsfnet import FSFNet
+
+    checkpoint = args.checkpoint or args.demo / "train" / "fusion" / "best.pt"
+    data = args.data or args.demo / "data"
+    if not checkpoint.is_file():
+        print(f"no checkpoint at {checkpoint}: running `fsfnet demo --out {args.demo}` first")
+        if cli(["demo", "--out", str(args.demo)]) != 0:
+            raise SystemExit("the demo failed")
+    cfg = FSFNet.load(checkpoint, "cpu").cfg
+    windows = OccWindows(data, "val", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
+    started = time.perf_counter()
+    results = evaluate(
+        windows,
+        [build_method("fsfnet", str(checkpoint), "cpu")],
+        rotate_ego_box=not args.axis_aligned_box,
+        batch_size=2,
+    )
+    print(
+        f"\n{results.samples} synthetic validation windows, grid {cfg.data.grid}, "
+        f"{time.perf_counter() - started:.0f} s\n"
+    )
+    print(report.planning_table(results))
+
+
+if __name__ == "__main__":
+    main()
