@@ -94,3 +94,18 @@ def test_vq_mamba_targets_and_forecast_probs() -> None:
     assert torch.equal(model.forecast(history), expected)
     with pytest.raises(InputError, match="match"):
         VQMamba(tok_cfg, _small(num_codes=32))
+
+
+def test_copy_prior_starts_at_copying_the_last_codes_and_learns() -> None:
+    torch.manual_seed(6)
+    history = torch.randint(0, 64, (2, 4, 8, 8))
+    copying = Predictor(_small(copy_prior=8.0))
+    assert torch.equal(copying.predict(history), history[:, -1:].expand(2, 4, 8, 8))
+    uniform = Predictor(_small(copy_prior=0.0))
+    assert float((uniform.predict(history) == history[:, -1:]).float().mean()) < 0.2
+    _, losses = copying(history, history[:, :4])
+    losses["loss"].backward()
+    grad = copying.copy_logit.grad
+    assert grad is not None and grad.shape == (4,)
+    # the last frame is the target of future frame 3 only: only its bonus should grow
+    assert grad[3] < 0 and (grad[:3] > 0).all()

@@ -92,3 +92,27 @@ def test_perplexity_of_uniform_usage_and_codebook_loss_without_ema() -> None:
         vq(torch.randn(3, 5))
     with pytest.raises(InputError, match="indices"):
         vq.lookup(torch.tensor([7]))
+
+
+def test_kmeans_seed_finds_the_cluster_centres() -> None:
+    torch.manual_seed(3)
+    centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    z = (centres[:, None] + 0.1 * torch.randn(4, 30, 2)).reshape(-1, 2)  # 4 tight clusters
+    means = z.reshape(4, 30, 2).mean(1).numpy()
+    # Lloyd from random rows may merge clusters; retry seeds until one seed is not degenerate,
+    # then the refined codebook must equal the cluster means (a plain NumPy mean per cluster).
+    for seed in range(10):
+        torch.manual_seed(seed)
+        vq = VectorQuantizer(4, 2, kmeans_iters=10, dead_threshold=0.0, decay=0.0).train()
+        vq._seed(z)
+        found = vq.codebook.numpy()
+        order = [int(np.argmin(((found - m) ** 2).sum(1))) for m in means]
+        if len(set(order)) == 4:
+            np.testing.assert_allclose(found[order], means, atol=1e-5)
+            break
+    else:
+        pytest.fail("k-means seeding never separated four far-apart clusters")
+    plain = VectorQuantizer(4, 2, kmeans_iters=0)
+    torch.manual_seed(0)
+    plain._seed(z)
+    assert any(torch.equal(plain.codebook[0], row) for row in z)  # random rows, unrefined

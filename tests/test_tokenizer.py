@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -129,3 +130,49 @@ def test_train_crop_cuts_training_batches_only() -> None:
     assert logits.shape == (1, 2, 18, 8, 8, 8)
     with torch.no_grad():
         assert tokenizer.eval()(frames)[0].shape == (1, 2, 18, 16, 16, 8)
+
+
+def test_balanced_cross_entropy_weights_match_hand_computation() -> None:
+    tokenizer = Tokenizer(_small_config(ce_balance=0.5))
+    labels = torch.tensor([17] * 12 + [4] * 3 + [11])  # shares 12/16, 3/16, 1/16
+    weights = tokenizer._class_weights(labels)
+    assert weights is not None
+    share = np.array([12, 3, 1]) / 16
+    raw = share**-0.5
+    expected = raw * 16 / (raw * [12, 3, 1]).sum()
+    np.testing.assert_allclose(weights[[17, 4, 11]].numpy(), expected, rtol=1e-5)
+    assert float((weights[labels]).mean()) == pytest.approx(1.0)
+    assert Tokenizer(_small_config(ce_balance=0.0))._class_weights(labels) is None
+
+
+def test_head_layout_gain_and_height_bias() -> None:
+    torch.manual_seed(7)
+    for head in ("table", "conv"):
+        cfg = _small_config(class_head=head, height_bias=True, logit_gain=3.0)
+        tokenizer = Tokenizer(cfg).eval()
+        last = tokenizer.decoder.net[-1]
+        with torch.no_grad():  # head silent: the logits are the biases alone
+            last.weight.zero_()
+            last.bias.zero_()
+            tokenizer.height_bias.copy_(torch.randn(8, 18))
+        logits = tokenizer.decode(
+            torch.zeros(1, 2, 4, 4, dtype=torch.int64)
+        )  # (1, 2, 18, 16, 16, 8)
+        expected = tokenizer.class_bias[:, None] + 3.0 * tokenizer.height_bias.t()  # (18, z)
+        torch.testing.assert_close(logits[0, 1, :, 5, 9], expected.detach())
+    with pytest.raises(InputError, match="class_head"):
+        Tokenizer(_small_config(class_head="mlp"))
+
+
+def test_zero_initialised_temporal_mamba_starts_as_identity() -> None:
+    torch.manual_seed(8)
+    frames = torch.randint(0, 18, (1, 3, 16, 16, 8))
+    zero = Tokenizer(_small_config(temporal_zero_init=True)).eval()
+    plain = Tokenizer(_small_config(temporal_mamba=False)).eval()
+    plain.load_state_dict(zero.state_dict(), strict=False)  # same encoder, no temporal layers
+    with torch.no_grad():
+        torch.testing.assert_close(zero.latents(frames), plain.latents(frames))
+        assert not torch.equal(
+            Tokenizer(_small_config(temporal_zero_init=False)).latents(frames),
+            Tokenizer(_small_config(temporal_mamba=False)).latents(frames),
+        )

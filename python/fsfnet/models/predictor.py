@@ -8,7 +8,9 @@ code embeddings (initialised from the tokenizer's codebook), a causal temporal M
 the history frames at every position, the frames folded into channels, then a U-Net with
 ``len(channels)`` scales (2x downsampling between scales) whose every scale mixes its token
 map with :class:`~fsfnet.models.mamba.Mamba2D` blocks (several scan orders), skip
-connections, and a 1x1 head to ``F * K`` logits.
+connections, and a 1x1 head to ``F * K`` logits. A learned bonus per future frame
+(``copy_prior`` at the start) is added to the logit of the last history frame's code at each
+position, so the predictor can start from "nothing moves" and learn the changes.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ class PredictorConfig:
     d_state: int = 16
     temporal_mamba: bool = True  # temporal Mamba across the history frames per position
     freeze_embeddings: bool = False  # keep the code embeddings at the tokenizer's codebook
+    # Start of a learned logit bonus (one per future frame) for the last history frame's code
+    # at each position: > 0 starts the predictor near "copy the last codes" (log K: p = 0.5),
+    # so training learns the changes. 0 starts it uniform (the bonus still learns).
+    copy_prior: float = 0.0
     scan_method: str = "auto"
 
     @classmethod
@@ -46,7 +52,13 @@ class PredictorConfig:
     @classmethod
     def tiny(cls) -> PredictorConfig:
         """Matches ``TokenizerConfig.tiny()`` (512 x 32 codes); trains on a CPU in minutes."""
-        return cls(code_dim=32, channels=(32, 64, 64), orders=("row", "col_reverse"), d_state=8)
+        return cls(
+            code_dim=32,
+            channels=(32, 64, 64),
+            orders=("row", "col_reverse"),
+            d_state=8,
+            copy_prior=6.0,
+        )
 
 
 class Predictor(nn.Module):
@@ -81,6 +93,7 @@ class Predictor(nn.Module):
         )
         self.head_norm = nn.GroupNorm(1, ch[0])
         self.head = nn.Conv2d(ch[0], cfg.future * cfg.num_codes, 1)
+        self.copy_logit = nn.Parameter(torch.full((cfg.future,), float(cfg.copy_prior)))
 
     def init_embeddings(self, codebook: Tensor) -> None:
         """Copy the tokenizer's codebook ``(K, code_dim)`` into the code embeddings."""
@@ -114,6 +127,9 @@ class Predictor(nn.Module):
             x = self.up_blocks[i](self.merges[i](torch.cat([x, skip], 1)))
         logits = self.head(F.silu(self.head_norm(x)))
         logits = logits.reshape(batch, self.cfg.future, self.cfg.num_codes, h, w)
+        last = history_codes[:, -1:, None].expand(batch, self.cfg.future, 1, h, w)
+        bonus = self.copy_logit.view(1, -1, 1, 1, 1).expand(batch, -1, 1, h, w)
+        logits = logits.scatter_add(2, last, bonus)  # + copy_logit[f] at the last code
         if future_codes is None:
             return logits, {}
         self._check_codes(future_codes, self.cfg.future, "future_codes")

@@ -30,6 +30,8 @@ class VectorQuantizer(nn.Module):
         dead_threshold: a code whose EMA count falls below this is restarted on a random
             encoder output of the current batch (0 disables restarts).
         eps: Laplace smoothing of the EMA counts.
+        kmeans_iters: Lloyd (k-means) iterations that refine the codebook seeded from the
+            first training batch (0: the seed is random batch vectors only).
     """
 
     codebook: Tensor
@@ -46,6 +48,7 @@ class VectorQuantizer(nn.Module):
         commitment: float = 0.25,
         dead_threshold: float = 1.0,
         eps: float = 1e-5,
+        kmeans_iters: int = 0,
     ) -> None:
         super().__init__()
         if num_codes < 1 or dim < 1:
@@ -55,6 +58,7 @@ class VectorQuantizer(nn.Module):
         self.num_codes, self.dim, self.ema = num_codes, dim, ema
         self.decay, self.commitment, self.eps = decay, commitment, eps
         self.dead_threshold = dead_threshold
+        self.kmeans_iters = kmeans_iters
         codebook = torch.randn(num_codes, dim) / dim**0.5
         if ema:
             self.register_buffer("codebook", codebook)
@@ -116,6 +120,8 @@ class VectorQuantizer(nn.Module):
     @torch.no_grad()
     def _seed(self, flat: Tensor) -> None:
         picks = _random_rows(flat, self.num_codes)
+        for _ in range(self.kmeans_iters):
+            picks = _lloyd_step(flat, picks)
         _broadcast(picks)
         self.codebook.data.copy_(picks)
         self.ema_sum.copy_(picks)
@@ -152,6 +158,15 @@ class VectorQuantizer(nn.Module):
 def _random_rows(flat: Tensor, count: int) -> Tensor:
     """``count`` rows of ``flat`` drawn uniformly at random (with replacement)."""
     return flat[torch.randint(flat.shape[0], (count,), device=flat.device)]
+
+
+def _lloyd_step(flat: Tensor, centers: Tensor) -> Tensor:
+    """One k-means step: each center moves to the mean of its rows (unused ones stay)."""
+    dist2 = centers.square().sum(1)[None] - 2 * flat @ centers.t()  # (m, k), up to a row term
+    assign = dist2.argmin(1)
+    sums = torch.zeros_like(centers).index_add_(0, assign, flat)
+    counts = torch.bincount(assign, minlength=centers.shape[0]).float()[:, None]
+    return torch.where(counts > 0, sums / counts.clamp(min=1.0), centers)
 
 
 def _all_reduce(tensor: Tensor) -> None:

@@ -7,7 +7,9 @@ Encoder: class embedding per voxel, the ``z`` heights folded into ``z * e`` chan
 map, a conv encoder with 2x downsamplings, then a causal temporal Mamba across the frames at
 every latent position (before the codebook), then the vector quantizer. Decoder: convs with
 2x upsamplings back to ``z * e`` channels; the logits of each height slot are dot products
-with the class-embedding table (as OccWorld).
+with the class-embedding table (as OccWorld; ``class_head="conv"``: a 1x1 conv to ``z * 18``
+logits instead), plus a per-label prior, an optional per-(height, label) bias, all scaled by
+``logit_gain`` (a reparametrisation that speeds up short CPU trainings; see the tiny preset).
 
 The temporal Mamba is causal over ``t``: the codes of frame ``t`` depend on frames ``<= t``
 only. So encoding ``history + future`` as one sequence gives the history the same codes as
@@ -59,6 +61,23 @@ class TokenizerConfig:
     lovasz_weight: float = 1.0
     vq_weight: float = 1.0
     lovasz_voxels: int | None = None  # Lovasz on a random subset of voxels (None: all)
+    # Output head: "table" (OccWorld: each height slot's z * e features dotted with the class
+    # embedding table) or "conv" (a 1x1 conv to z * 18 logits: per-height-slot logits).
+    class_head: str = "table"
+    # Class-balanced CE: label c of a batch weighs (share_c)^-ce_balance, normalised to a
+    # voxel mean of 1 (0: plain CE; 0.5: inverse square-root frequency).
+    ce_balance: float = 0.0
+    # A learned bias per (height slot, label) besides the per-label prior: the ground, say,
+    # lives at a few heights only, which a per-label bias cannot say.
+    height_bias: bool = False
+    # The head's logits (and the height bias) are ``logit_gain`` x what the layers compute:
+    # > 1 lets an Adam step move a logit by that much more, so confident logits (several
+    # nats) are reached in tens of steps, not hundreds.
+    logit_gain: float = 1.0
+    # Zero-initialised output projections of the temporal Mamba: it starts as the identity
+    # (residual), so the untrained SSM does not scramble the encoder's features.
+    temporal_zero_init: bool = False
+    kmeans_init: int = 0  # Lloyd iterations on the first training batch to seed the codebook
     # Training mode only: each batch is cut to one random (train_crop x train_crop) window
     # (same place in every frame) before encoding; a conv encoder learns the same from
     # windows, at a fraction of the cost. None: whole frames.
@@ -78,7 +97,13 @@ class TokenizerConfig:
             code_dim=32,
             d_state=8,
             lovasz_voxels=50_000,
-            train_crop=64,
+            # measured (benchmarks/bench_tokenizer_quality.py): 32 x 32 windows run 4x the
+            # steps of 64 x 64 ones at the same quality per step; the logit gain and height
+            # bias reach confident logits in tens of steps
+            train_crop=32,
+            height_bias=True,
+            logit_gain=10.0,
+            temporal_zero_init=True,
         )
 
     @property
@@ -93,9 +118,13 @@ class Tokenizer(nn.Module):
         super().__init__()
         if any(c % 8 for c in cfg.channels) or not cfg.channels:
             raise InputError(f"tokenizer channels must be multiples of 8, got {cfg.channels}")
+        if cfg.class_head not in CLASS_HEADS:
+            raise InputError(f"class_head must be one of {CLASS_HEADS}, got {cfg.class_head!r}")
         self.cfg = cfg
         self.embed = nn.Embedding(NUM_LABELS, cfg.class_dim)
         self.class_bias = nn.Parameter(torch.tensor(OCC3D_LABEL_SHARE).log())
+        self.height_bias = nn.Parameter(torch.zeros(cfg.height, NUM_LABELS))
+        self.height_bias.requires_grad_(cfg.height_bias)
         folded = cfg.height * cfg.class_dim
         self.encoder = _Encoder(folded, cfg)
         self.temporal = nn.Sequential(
@@ -104,6 +133,9 @@ class Tokenizer(nn.Module):
                 for _ in range(cfg.temporal_layers if cfg.temporal_mamba else 0)
             ]
         )
+        if cfg.temporal_zero_init:
+            for layer in self.temporal:
+                nn.init.zeros_(layer.mamba.out_proj.weight)
         self.quantizer = VectorQuantizer(
             cfg.num_codes,
             cfg.code_dim,
@@ -111,8 +143,10 @@ class Tokenizer(nn.Module):
             decay=cfg.ema_decay,
             commitment=cfg.commitment,
             dead_threshold=cfg.dead_threshold,
+            kmeans_iters=cfg.kmeans_init,
         )
-        self.decoder = _Decoder(folded, cfg)
+        out_channels = cfg.height * (NUM_LABELS if cfg.class_head == "conv" else cfg.class_dim)
+        self.decoder = _Decoder(out_channels, cfg)
 
     def forward(self, frames: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Reconstruct ``frames (b, t, x, y, z)``: ``(logits (b, t, 18, x, y, z), losses)``.
@@ -127,7 +161,7 @@ class Tokenizer(nn.Module):
         quantized, _, vq = self.quantizer(latents)
         logits = self._decode_latents(quantized, frames.shape[2:])  # (b, t, x, y, z, k)
         rows, labels = logits.reshape(-1, NUM_LABELS), frames.reshape(-1)
-        ce = F.cross_entropy(rows, labels)
+        ce = F.cross_entropy(rows, labels, weight=self._class_weights(labels))
         if self.cfg.lovasz_voxels is not None and labels.numel() > self.cfg.lovasz_voxels:
             pick = torch.randint(labels.numel(), (self.cfg.lovasz_voxels,), device=labels.device)
             rows, labels = rows[pick], labels[pick]
@@ -172,11 +206,22 @@ class Tokenizer(nn.Module):
         batch, steps, h, w, c = quantized.shape
         x, y, z = grid
         maps = quantized.reshape(batch * steps, h, w, c).permute(0, 3, 1, 2)  # (b t, c, h, w)
-        feats = self.decoder(maps)  # (b t, z e, x, y)
+        feats = self.decoder(maps)  # (b t, z e, x, y) or (b t, z k, x, y)
         feats = feats.reshape(batch, steps, z, -1, x, y).permute(0, 1, 4, 5, 2, 3)
-        return torch.addmm(  # (b, t, x, y, z, e) @ (e, k)
-            self.class_bias, feats.reshape(-1, self.cfg.class_dim), self.embed.weight.t()
-        ).reshape(batch, steps, x, y, z, NUM_LABELS)
+        gain = self.cfg.logit_gain
+        bias = self.class_bias + gain * self.height_bias  # (z, k)
+        if self.cfg.class_head == "conv":  # (b, t, x, y, z, k)
+            return torch.add(bias, feats, alpha=gain)
+        logits = torch.matmul(feats, self.embed.weight.t())  # (b, t, x, y, z, e) @ (e, k)
+        return torch.add(bias, logits, alpha=gain)
+
+    def _class_weights(self, labels: Tensor) -> Tensor | None:
+        """CE weights ``(18,)`` of a batch's labels (``cfg.ce_balance``), or None."""
+        if self.cfg.ce_balance <= 0:
+            return None
+        counts = torch.bincount(labels, minlength=NUM_LABELS).float()
+        weights = (counts / counts.sum()).clamp(min=1e-6) ** -self.cfg.ce_balance
+        return weights * counts.sum() / (weights * counts).sum()  # voxel mean of 1
 
     def _train_crop(self, frames: Tensor) -> Tensor:
         crop = self.cfg.train_crop
@@ -269,6 +314,9 @@ class _Decoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
+
+
+CLASS_HEADS = ("table", "conv")
 
 
 def _norm(channels: int) -> nn.GroupNorm:
