@@ -8,11 +8,16 @@ drives with known ego motion (flat ground, static boxes of varied heights, movin
   matching with cross-check, ``cv2.findHomography(..., cv2.RANSAC, 3.0)``, then
   ``cv2.warpPerspective`` (nearest, border 17) of the last frame by ``H^k``, 4 slices a call.
 
-Printed: ms per 4-step forecast (median of interleaved runs, one thread each), their ratio,
-the homography error of each (mean distance over the grid to the true motion, in cells) and
-the engine's batch throughput on 1 and 2 threads.
+Printed, per scene set: ms per 4-step forecast (one thread; the median over drives of the
+fastest of ``--repeats`` interleaved runs, the least disturbed by other load) for the
+engine's two models (``model="homography"``, the paper's default, and ``model="rigid"``) and
+for OpenCV, the ratios, the instructions per forecast of each (valgrind's cachegrind, when
+installed: the repeatable measure on a shared, loaded machine, where wall-clock ratios swing
+by 30 % and more), and the homography error of each (mean distance over the grid to the true
+motion, in cells); then the engine's batch throughput on 1 and 2 threads.
 
     python benchmarks/bench_bevflow.py [--sequences 12] [--synth 4] [--repeats 5]
+        [--no-instructions]
 
 The drives are a box world made here and, when ``--synth`` > 0, scenes of the project's
 synthetic town (``fsfnet.data.synth``: hills, rough ground, noise, traffic).
@@ -21,8 +26,15 @@ synthetic town (``fsfnet.data.synth``: hills, rough ground, noise, traffic).
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 
 import cv2
 import numpy as np
@@ -187,33 +199,89 @@ def synth_drives(count: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def compare(name: str, drives: list[tuple[np.ndarray, np.ndarray]], repeats: int) -> None:
-    """Times both pipelines (interleaved, one thread each) and prints their errors."""
-    engine_ms, opencv_ms = [], []
-    errors: dict[str, list[float]] = {"engine": [], "engine, homography model": [], "opencv": []}
+MODELS = ("homography", "rigid")
+
+
+def run_pipeline(pipeline: str, history: np.ndarray) -> object:
+    """One 4-step forecast by `pipeline`: "opencv" or an engine model."""
+    if pipeline == "opencv":
+        return opencv_forecast(history)
+    return bevflow.forecast(history, threads=1, model=pipeline)  # type: ignore[arg-type]
+
+
+def instructions(pipeline: str, histories: np.ndarray, extra: int = 3) -> float | None:
+    """Instructions per forecast of `pipeline`, by cachegrind: the difference of a run with
+    1 + `extra` forecasts and one with 1 (start-up and first-call costs cancel); None
+    without valgrind."""
+    valgrind = shutil.which("valgrind")
+    if valgrind is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "histories.npy")
+        np.save(path, histories)
+        counts = []
+        for n in (1, 1 + extra):
+            command = [
+                valgrind, "--tool=cachegrind", "--cache-sim=no",
+                "--cachegrind-out-file=/dev/null", sys.executable, __file__,
+                "--count", pipeline, path, str(n),
+            ]  # fmt: skip
+            env = {**os.environ, "RAYON_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+            done = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
+            found = re.search(r"I\s+refs:\s+([\d,]+)", done.stderr)
+            if found is None:
+                return None
+            counts.append(int(found.group(1).replace(",", "")))
+    return (counts[1] - counts[0]) / extra
+
+
+def count_main(pipeline: str, path: str, n: int) -> None:
+    """The child of :func:`instructions`: `n` forecasts of the saved histories, cycling."""
+    cv2.setNumThreads(1)
+    histories = np.load(path)
+    for i in range(n):
+        run_pipeline(pipeline, histories[i % len(histories)])
+
+
+def compare(
+    name: str, drives: list[tuple[np.ndarray, np.ndarray]], repeats: int, count: bool
+) -> None:
+    """Times the pipelines (interleaved, one thread each) and prints their errors."""
+    pipelines = (*MODELS, "opencv")
+    ms: dict[str, list[float]] = {p: [] for p in pipelines}
+    errors: dict[str, list[float]] = {p: [] for p in pipelines}
     for frames, truth in drives:
         history = frames[:4]
-        bevflow.forecast(history, threads=1)  # warm-up
-        opencv_forecast(history)
-        for _ in range(repeats):  # interleaved, so both see the same machine load
-            engine_ms.append(median_ms(lambda h=history: bevflow.forecast(h, threads=1), 1))
-            opencv_ms.append(median_ms(lambda h=history: opencv_forecast(h), 1))
+        for p in pipelines:  # warm-up
+            run_pipeline(p, history)
+        runs: dict[str, list[float]] = {p: [] for p in pipelines}
+        for _ in range(repeats):  # interleaved, so all see the same machine load
+            for p in pipelines:
+                runs[p].append(median_ms(partial(run_pipeline, p, history), 1))
+        for p in pipelines:  # the fastest run of each drive: the least disturbed by load
+            ms[p].append(min(runs[p]))
         maps = bevflow.height_map(history[-2:])
-        h_engine, _ = bevflow.estimate_homography(maps[0], maps[1])
-        h_paper, _ = bevflow.estimate_homography(maps[0], maps[1], model="homography")
-        errors["engine"].append(grid_error(h_engine, truth[2]))
-        errors["engine, homography model"].append(grid_error(h_paper, truth[2]))
-        h_cv = opencv_homography(history[-2], history[-1])
-        errors["opencv"].append(grid_error(h_cv, truth[2]))
+        for model in MODELS:
+            h, _ = bevflow.estimate_homography(maps[0], maps[1], model=model)  # type: ignore[arg-type]
+            errors[model].append(grid_error(h, truth[2]))
+        errors["opencv"].append(grid_error(opencv_homography(history[-2], history[-1]), truth[2]))
 
-    engine, opencv = float(np.median(engine_ms)), float(np.median(opencv_ms))
+    histories = np.stack([frames[:4] for frames, _ in drives[:4]])
+    counts = {p: instructions(p, histories) if count else None for p in pipelines}
+    median = {p: float(np.median(v)) for p, v in ms.items()}
     print(f"{name}: {len(drives)} drives, 4 history frames of {SHAPE}, 4-step forecast")
-    print(f"  engine  {engine:7.2f} ms per forecast (one thread)")
-    print(f"  opencv  {opencv:7.2f} ms per forecast (one thread)")
-    print(f"  ratio   {opencv / engine:7.1f}x faster")
+    print(f"  {'pipeline':<20} {'ms':>7} {'x faster':>9} {'Minstr':>8} {'x fewer':>8}")
+    for p in pipelines:
+        label = "opencv" if p == "opencv" else f"engine, {p}"
+        speed = median["opencv"] / median[p]
+        c, base = counts[p], counts["opencv"]
+        c_text = f"{c / 1e6:8.1f}" if c else f"{'-':>8}"
+        ratio = f"{base / c:8.1f}" if c and base else f"{'-':>8}"
+        print(f"  {label:<20} {median[p]:7.2f} {speed:9.1f} {c_text} {ratio}")
     print("  homography error vs the true ego motion (mean over the grid, cells):")
-    for label, values in errors.items():
-        print(f"    {label:<26} {summary(values)}")
+    for p in pipelines:
+        label = "opencv" if p == "opencv" else f"engine, {p}"
+        print(f"    {label:<20} {summary(errors[p])}")
 
 
 def main() -> None:
@@ -222,24 +290,40 @@ def main() -> None:
     parser.add_argument("--synth", type=int, default=4, help="fsfnet.data.synth scenes (0: none)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--no-instructions", action="store_true", help="skip the valgrind instruction counts"
+    )
+    parser.add_argument("--count", nargs=3, help=argparse.SUPPRESS)  # the counting child
     args = parser.parse_args()
+    if args.count:
+        count_main(args.count[0], args.count[1], int(args.count[2]))
+        return
 
     cv2.setNumThreads(1)
+    count = not args.no_instructions
+    print(
+        "Wall-clock times are medians on a machine possibly shared and loaded; the"
+        " instruction counts\n(valgrind cachegrind, one thread) are the repeatable measure.\n"
+    )
     rng = np.random.default_rng(args.seed)
     drives = [drive(rng) for _ in range(args.sequences)]
-    compare("box world", drives, args.repeats)
+    compare("box world", drives, args.repeats, count)
     if args.synth > 0:
-        compare("synthetic town", synth_drives(args.synth, args.seed), args.repeats)
+        compare("synthetic town", synth_drives(args.synth, args.seed), args.repeats, count)
 
     histories = np.stack([frames[:4] for frames, _ in drives])  # (B, 4, X, Y, Z)
     print(f"batch throughput ({len(histories)} box-world drives in one call):")
     base = None
     for threads in (1, 2):
         bevflow.forecast(histories, threads=threads)
-        ms = median_ms(lambda t=threads: bevflow.forecast(histories, threads=t), args.repeats)
+        ms = median_ms(partial(bevflow.forecast, histories, threads=threads), args.repeats)
         rate = 1e3 * len(histories) / ms
         base = base or rate
         print(f"  {threads} thread(s): {rate:7.1f} sequences/s  ({rate / base:.2f}x)")
+    print(
+        f"  (scaling needs {os.cpu_count()} cores free; on a machine loaded by other work,"
+        " as this one may be, the 2-thread figure is unreliable)"
+    )
 
 
 if __name__ == "__main__":

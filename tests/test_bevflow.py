@@ -44,6 +44,18 @@ def warp_reference(vol: np.ndarray, h: np.ndarray) -> np.ndarray:
     return np.stack(slices, axis=-1)
 
 
+def near_ties(h: np.ndarray, rows: int, cols: int, margin: float = 1e-4) -> np.ndarray:
+    """Output cells whose source ``H^-1 p`` lies within ``margin`` of a rounding tie (k + 0.5).
+
+    There the nearest source cell depends on the arithmetic: OpenCV 5 computes warp
+    coordinates in float32 (errors near 1e-5 cells), the engine in float64 as OpenCV 4 did.
+    """
+    v, u = np.mgrid[0:rows, 0:cols]
+    q = np.linalg.inv(h) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    frac = np.abs(np.mod(q[:2] / q[2], 1.0) - 0.5)
+    return (frac < margin).any(axis=0).reshape(rows, cols)
+
+
 def grid_error(a: np.ndarray, b: np.ndarray, rows: int, cols: int) -> float:
     """Mean distance, in cells, between the images of every grid cell under a and b."""
     v, u = np.mgrid[0:rows, 0:cols]
@@ -224,20 +236,40 @@ def test_warp_of_a_batch_warps_every_frame() -> None:
 # --- estimates on scenes of known ego motion --------------------------------------------
 
 
+@pytest.mark.parametrize("model", [None, "homography", "rigid"])
 def test_estimate_homography_recovers_the_ego_motion(
-    drives: list[tuple[np.ndarray, np.ndarray]],
+    drives: list[tuple[np.ndarray, np.ndarray]], model: str | None
 ) -> None:
     for frames, truth in drives:
         maps = bevflow.height_map(frames)
-        h, ratio = bevflow.estimate_homography(maps[-2], maps[-1])
+        if model is None:  # the default: the paper's general homography
+            h, ratio = bevflow.estimate_homography(maps[-2], maps[-1])
+        else:
+            h, ratio = bevflow.estimate_homography(maps[-2], maps[-1], model=model)  # type: ignore[arg-type]
         assert grid_error(h, truth[-1], 200, 200) < 0.5
         assert 0.3 < ratio <= 1.0
 
 
-def test_estimate_on_a_small_grid() -> None:
+def test_default_model_is_the_general_homography(
+    drives: list[tuple[np.ndarray, np.ndarray]],
+) -> None:
+    frames, _ = drives[2]
+    maps = bevflow.height_map(frames[-2:])
+    default, _ = bevflow.estimate_homography(maps[0], maps[1])
+    general, _ = bevflow.estimate_homography(maps[0], maps[1], model="homography")
+    rigid, _ = bevflow.estimate_homography(maps[0], maps[1], model="rigid")
+    np.testing.assert_array_equal(default, general)
+    assert np.abs(general[2, :2]).max() > 0.0  # perspective entries are estimated
+    # the rigid model: a rotation (orthonormal linear part) and a translation
+    np.testing.assert_allclose(rigid[:2, :2] @ rigid[:2, :2].T, np.eye(2), atol=1e-9)
+    np.testing.assert_array_equal(rigid[2], [0.0, 0.0, 1.0])
+
+
+@pytest.mark.parametrize("model", ["homography", "rigid"])
+def test_estimate_on_a_small_grid(model: str) -> None:
     frames, truth = drive(11, frames=2, shape=(96, 96, 16))
     maps = bevflow.height_map(frames)
-    h, _ = bevflow.estimate_homography(maps[0], maps[1])
+    h, _ = bevflow.estimate_homography(maps[0], maps[1], model=model)  # type: ignore[arg-type]
     assert grid_error(h, truth[0], 96, 96) < 0.5
 
 
@@ -251,19 +283,23 @@ def test_flat_maps_give_identity_and_zero_ratio() -> None:
 # --- forecasts ----------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("model", ["homography", "rigid"])
 def test_forecast_warps_the_last_frame_by_powers_of_the_estimate(
-    drives: list[tuple[np.ndarray, np.ndarray]],
+    drives: list[tuple[np.ndarray, np.ndarray]], model: str
 ) -> None:
     frames, _ = drives[0]
     history = frames[:4]
     maps = bevflow.height_map(history)
-    h, _ = bevflow.estimate_homography(maps[2], maps[3])
-    out = bevflow.forecast(history, steps=3)
+    h, _ = bevflow.estimate_homography(maps[2], maps[3], model=model)  # type: ignore[arg-type]
+    out = bevflow.forecast(history, steps=3, model=model)  # type: ignore[arg-type]
     assert out.shape == (3, 200, 200, 16) and out.dtype == np.uint8
     for k in range(3):
-        np.testing.assert_array_equal(
-            out[k], warp_reference(history[-1], np.linalg.matrix_power(h, k + 1))
-        )
+        hk = np.linalg.matrix_power(h, k + 1)
+        np.testing.assert_array_equal(out[k], bevflow.warp(history[-1], hk))
+        # OpenCV agrees everywhere but at cells within 1e-4 of a rounding tie
+        differ = (out[k] != warp_reference(history[-1], hk)).any(axis=-1)
+        assert not (differ & ~near_ties(hk, 200, 200)).any()
+        assert differ.sum() <= 3
 
 
 def test_forecast_beats_copying_the_last_frame(

@@ -47,7 +47,7 @@ def estimate_homography(
     h1: NDArray[np.uint8],
     ransac_threshold: float = 1.0,
     seed: int = 0,
-    model: str = "rigid",
+    model: str = "homography",
 ) -> tuple[NDArray[np.float64], float]:
     """Homography from height map ``h0`` to ``h1`` and its inlier ratio (identity, 0.0 if none)."""
 
@@ -59,7 +59,7 @@ def forecast(
     ransac_threshold: float = 1.0,
     seed: int = 0,
     threads: int | None = None,
-    model: str = "rigid",
+    model: str = "homography",
 ) -> NDArray[np.uint8]:
     """``(steps, X, Y, Z)`` (or ``(B, steps, X, Y, Z)``) forecast of a ``(B?, T, X, Y, Z)`` history.
 

@@ -127,21 +127,23 @@ def estimate_homography(
     h1: ArrayLike,
     ransac_threshold: float = 1.0,
     seed: int = 0,
-    model: Model = "rigid",
+    model: Model = "homography",
 ) -> tuple[np.ndarray, float]:
     """Homography from height map ``h0`` to ``h1`` and its inlier ratio.
 
     Corners of ``h0`` (Shi-Tomasi, spread over the map; flat ground has none) are tracked
     into ``h1`` by pyramidal Lucas-Kanade with a forward-backward check, then fitted by
-    :func:`find_homography`'s RANSAC with ``ransac_threshold`` (cells); every corner is then
-    tracked again from that first fit and fitted once more.
+    :func:`find_homography`'s RANSAC with ``ransac_threshold`` (cells).
 
     Args:
         h0, h1: uint8 height maps ``(X, Y)`` of the same shape (see :func:`height_map`).
-        model: ``"rigid"`` (default): the rotation + translation closest to the RANSAC
-            inliers, the exact model of ego motion on a BEV grid, which extrapolates well where
-            the inliers cover only part of the map; or ``"homography"``: the refined RANSAC
-            homography itself, as in the paper.
+        model: ``"homography"`` (default, the paper): the general homography, RANSAC +
+            refit + Levenberg-Marquardt on the inliers, then refined by direct alignment of
+            the two height images (inverse compositional Gauss-Newton over every textured
+            cell, Huber-weighted against moving objects), which pins down the 8 entries far
+            better than a few quantised corners; or ``"rigid"``: the rotation + translation
+            closest to the RANSAC inliers after a second, guided tracking pass (the exact
+            model of ego motion on a BEV grid).
 
     Returns:
         ``(H, inlier_ratio)``; the identity and 0.0 when the maps carry too little structure
@@ -222,7 +224,7 @@ def forecast(
     ransac_threshold: float = 1.0,
     seed: int = 0,
     threads: int | None = None,
-    model: Model = "rigid",
+    model: Model = "homography",
 ) -> np.ndarray:
     """The coarse BEV-flow forecast: the last history frame warped by ``H^k``, k = 1..steps.
 

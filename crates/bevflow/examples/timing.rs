@@ -45,12 +45,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     time("pyramid", 50, || {
         bevflow::image::pyramid(blurred.clone(), 4, 12)
     });
-    time("gradients", 50, || blurred.gradients());
+    let gradients = time("gradients", 50, || blurred.gradients());
     time("min eigenvalues", 50, || {
-        bevflow::features::min_eigenvalues(&blurred)
+        bevflow::features::min_eigenvalues(&blurred, &gradients)
     });
     let c = time("corners", 50, || {
-        bevflow::features::corners(&blurred, &params.track.corners)
+        bevflow::features::corners(&blurred, &gradients, &params.track.corners)
     });
     println!("{} corners", c.len());
     let m = time("correspondences", 20, || {

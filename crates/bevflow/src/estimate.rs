@@ -14,11 +14,14 @@ pub struct EstimateParams {
     pub track: TrackParams,
     /// Fewest inliers accepted.
     pub min_inliers: usize,
-    /// Re-track every corner from the first fit and fit again (sharper, fewer lost tracks).
+    /// Re-track every corner from the first fit and fit again (sharper, fewer lost tracks);
+    /// skipped when the direct refinement runs, which supersedes it.
     pub guided_pass: bool,
-    /// Final model: the rotation + translation closest to the RANSAC inliers (default: ego
-    /// motion is rigid on a BEV grid) or the general homography of the paper.
+    /// Final model: the general homography of the paper (default) or the rotation +
+    /// translation closest to the RANSAC inliers (ego motion is rigid on a BEV grid).
     pub rigid: bool,
+    /// Direct alignment of the height images after the homography fit (not for `rigid`).
+    pub direct: crate::direct::DirectParams,
 }
 
 impl Default for EstimateParams {
@@ -31,7 +34,8 @@ impl Default for EstimateParams {
             track: TrackParams::default(),
             min_inliers: 8,
             guided_pass: true,
-            rigid: true,
+            rigid: false,
+            direct: crate::direct::DirectParams::default(),
         }
     }
 }
@@ -70,10 +74,14 @@ pub fn estimate_homography(
     let Some((mut h, mut ratio)) = first else {
         return Ok(none);
     };
-    if params.guided_pass {
+    let direct = !params.rigid && params.direct.iterations > 0;
+    if params.guided_pass && !direct {
         if let Some(better) = fit(&pair.correspondences(&params.track, Some(&h)), params)? {
             (h, ratio) = better;
         }
+    }
+    if direct {
+        h = pair.refine_direct(&h, &params.direct);
     }
     if !plausible(&h, rows, cols) {
         return Ok(none);
@@ -215,10 +223,19 @@ mod tests {
     #[test]
     fn recovers_rotation_and_translation() {
         let (a, b, truth) = scene(0.06, 3.0, -2.0);
-        let (h, ratio) = estimate_homography(&a, &b, 96, 96, &EstimateParams::default()).unwrap();
-        let err = mean_grid_error(&h, &truth, 96, 96);
-        assert!(err < 0.5, "mean grid error {err}, ratio {ratio}, h {h}");
-        assert!(ratio > 0.3);
+        for rigid in [false, true] {
+            let params = EstimateParams {
+                rigid,
+                ..EstimateParams::default()
+            };
+            let (h, ratio) = estimate_homography(&a, &b, 96, 96, &params).unwrap();
+            let err = mean_grid_error(&h, &truth, 96, 96);
+            assert!(
+                err < 0.5,
+                "rigid {rigid}: grid error {err}, ratio {ratio}, h {h}"
+            );
+            assert!(ratio > 0.3);
+        }
     }
 
     #[test]

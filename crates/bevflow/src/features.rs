@@ -38,11 +38,11 @@ impl Default for CornerParams {
     }
 }
 
-/// Minimum-eigenvalue map of the 5 x 5 structure tensor of `img` (0 within 2 cells of the border).
-pub fn min_eigenvalues(img: &Image) -> Vec<f32> {
+/// Minimum-eigenvalue map of the 5 x 5 structure tensor of `img` (0 within 2 cells of the
+/// border), from its gradients `(gu, gv)` (see [`Image::gradients`]).
+pub fn min_eigenvalues(img: &Image, (gu, gv): &(Image, Image)) -> Vec<f32> {
     const R: usize = 2;
     let (rows, cols) = (img.rows, img.cols);
-    let (gu, gv) = img.gradients();
     let mut guu = Vec::with_capacity(rows * cols);
     let mut guv = Vec::with_capacity(rows * cols);
     let mut gvv = Vec::with_capacity(rows * cols);
@@ -100,9 +100,9 @@ fn box_sum(data: &[f32], rows: usize, cols: usize, r: usize) -> Vec<f32> {
     out
 }
 
-/// Best corners of `img`, best first.
-pub fn corners(img: &Image, params: &CornerParams) -> Vec<Corner> {
-    let scores = min_eigenvalues(img);
+/// Best corners of `img` whose gradients are `gradients`, best first.
+pub fn corners(img: &Image, gradients: &(Image, Image), params: &CornerParams) -> Vec<Corner> {
+    let scores = min_eigenvalues(img, gradients);
     let (rows, cols) = (img.rows, img.cols);
     let border = params.border.max(2);
     if rows <= 2 * border || cols <= 2 * border {
@@ -159,7 +159,7 @@ mod tests {
             cols: 32,
             data: vec![2.0; 1024],
         };
-        assert!(corners(&img, &CornerParams::default()).is_empty());
+        assert!(corners(&img, &img.gradients(), &CornerParams::default()).is_empty());
     }
 
     #[test]
@@ -167,6 +167,7 @@ mod tests {
         let img = square(40, 40, 12, 15, 10);
         let found = corners(
             &img,
+            &img.gradients(),
             &CornerParams {
                 spacing: 3,
                 ..CornerParams::default()
@@ -200,7 +201,7 @@ mod tests {
     #[test]
     fn straight_edges_score_low() {
         let img = square(40, 40, 5, 5, 30);
-        let scores = min_eigenvalues(&img);
+        let scores = min_eigenvalues(&img, &img.gradients());
         // middle of the top edge vs the top-left corner
         assert!(scores[5 * 40 + 20] < 0.1 * scores[5 * 40 + 5]);
     }

@@ -9,7 +9,7 @@ use crate::estimate::{estimate_homography, EstimateParams};
 use crate::grid::{check_labels, Grid};
 use crate::heightmap::height_map_unchecked;
 use crate::homography::{check_finite, inverse_unscaled, Homography};
-use crate::warp::warp_frame;
+use crate::warp::{warp_frame, warp_frame_append};
 
 /// Where the motion of the forecast comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,19 +52,34 @@ pub fn forecast(
     check_forecast_input(history, batch, frames, grid, params, ego)?;
     let steps = params.steps;
     let seq_in = frames * grid.voxels();
+    // the inverse homographies `H^-k` of every step of sequence `b`
+    let inverses = |b: usize, seq: &[u8]| -> Result<Vec<Homography>> {
+        let per_step = match ego {
+            Some(all) => cumulative(&all[b * steps..(b + 1) * steps]),
+            None => powers(&estimate_motion(seq, frames, grid, params)?, steps),
+        };
+        per_step
+            .iter()
+            .map(|g| inverse_unscaled("ego_motion", g))
+            .collect()
+    };
+    if batch == 1 && grid.z == 16 {
+        // one sequence: the frames appended, the output never zero-filled
+        let last = &history[(frames - 1) * grid.voxels()..];
+        let mut columns = Vec::with_capacity(steps * grid.cells());
+        for inv in inverses(0, history)? {
+            warp_frame_append(last, grid, &inv, &mut columns);
+        }
+        return Ok(columns.into_flattened());
+    }
     let seq_out = steps * grid.voxels();
     let mut out = vec![0u8; batch * seq_out];
     out.par_chunks_mut(seq_out)
         .zip(history.par_chunks(seq_in))
         .enumerate()
         .try_for_each(|(b, (dst, seq))| {
-            let per_step = match ego {
-                Some(all) => cumulative(&all[b * steps..(b + 1) * steps]),
-                None => powers(&estimate_motion(seq, frames, grid, params)?, steps),
-            };
             let last = &seq[(frames - 1) * grid.voxels()..];
-            for (frame, g) in dst.chunks_exact_mut(grid.voxels()).zip(&per_step) {
-                let inv = inverse_unscaled("ego_motion", g)?;
+            for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses(b, seq)?) {
                 warp_frame(last, grid, &inv, frame);
             }
             Ok(())

@@ -35,11 +35,34 @@ pub fn column_height(column: &[u8]) -> u8 {
     0
 }
 
+/// Height of a column of 16 levels, top half first: the highest byte differing from
+/// `FREE` names the top (most columns are ground or low, so the top half is usually free).
+#[inline(always)]
+fn column_height16(column: &[u8; 16]) -> u8 {
+    const FREE8: u64 = u64::from_le_bytes([FREE; 8]);
+    let (low, high) = column.split_at(8);
+    let word = |half: &[u8]| {
+        let mut bytes = [FREE; 8];
+        bytes.copy_from_slice(half);
+        u64::from_le_bytes(bytes) ^ FREE8
+    };
+    let high = word(high);
+    if high != 0 {
+        return (16 - high.leading_zeros() / 8) as u8;
+    }
+    let low = word(low);
+    if low != 0 {
+        (8 - low.leading_zeros() / 8) as u8
+    } else {
+        0
+    }
+}
+
 /// Height map `(X, Y)` of one frame whose labels are already validated.
 pub fn height_map_unchecked(vol: &[u8], grid: Grid) -> Vec<u8> {
     if grid.z == 16 {
         let (columns, _) = vol.as_chunks::<16>();
-        return columns.iter().map(|c| column_height(c)).collect();
+        return columns.iter().map(column_height16).collect();
     }
     vol.chunks_exact(grid.z).map(column_height).collect()
 }
@@ -80,6 +103,9 @@ mod tests {
                     column[0] = 11;
                 }
                 assert_eq!(column_height(&column) as usize, top, "z {z}");
+                if let Ok(c16) = <[u8; 16]>::try_from(column.as_slice()) {
+                    assert_eq!(column_height16(&c16) as usize, top);
+                }
             }
         }
     }

@@ -34,39 +34,31 @@ impl Image {
         self.blur_subsampled(2)
     }
 
-    /// The binomial blur evaluated at every `step`-th row and column.
+    /// The binomial blur evaluated at every `step`-th row and column: the vertical pass at
+    /// the kept rows only (whole rows, vectorised), then the horizontal one at the kept
+    /// columns.
     fn blur_subsampled(&self, step: usize) -> Self {
         const K: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
         let (rows, cols) = (self.rows, self.cols);
         let (out_rows, out_cols) = (rows.div_ceil(step), cols.div_ceil(step));
         let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-        // horizontal pass at the kept columns, every row
-        let mut tmp = vec![0.0f32; rows * out_cols];
-        for v in 0..rows {
-            let row = &self.data[v * cols..(v + 1) * cols];
-            for (j, out) in tmp[v * out_cols..(v + 1) * out_cols].iter_mut().enumerate() {
-                let u = j * step;
-                *out = if u >= 2 && u + 2 < cols {
-                    K[0] * (row[u - 2] + row[u + 2])
-                        + K[1] * (row[u - 1] + row[u + 1])
-                        + K[2] * row[u]
-                } else {
-                    (0..5)
-                        .map(|k| K[k] * row[clamp(u as isize + k as isize - 2, cols)])
-                        .sum()
-                };
+        let mut data = Vec::with_capacity(out_rows * out_cols);
+        // a kept row blurred vertically, padded by 2 replicated cells on each side
+        let mut column = vec![0.0f32; cols + 4];
+        for i in 0..out_rows {
+            let v = (i * step) as isize;
+            let source = |k: isize| &self.data[clamp(v + k - 2, rows) * cols..][..cols];
+            let (r0, r1, r2, r3, r4) = (source(0), source(1), source(2), source(3), source(4));
+            for (u, c) in column[2..cols + 2].iter_mut().enumerate() {
+                *c = K[0] * (r0[u] + r4[u]) + K[1] * (r1[u] + r3[u]) + K[2] * r2[u];
             }
-        }
-        // vertical pass at the kept rows
-        let mut data = vec![0.0f32; out_rows * out_cols];
-        for (i, out) in data.chunks_exact_mut(out_cols).enumerate() {
-            let v = i * step;
-            for (k, weight) in K.iter().enumerate() {
-                let src = &tmp[clamp(v as isize + k as isize - 2, rows) * out_cols..][..out_cols];
-                for (o, t) in out.iter_mut().zip(src) {
-                    *o += weight * t;
-                }
-            }
+            let (first, last) = (column[2], column[cols + 1]);
+            column[..2].fill(first);
+            column[cols + 2..].fill(last);
+            data.extend((0..out_cols).map(|j| {
+                let c = &column[j * step..j * step + 5];
+                K[0] * (c[0] + c[4]) + K[1] * (c[1] + c[3]) + K[2] * c[2]
+            }));
         }
         Self {
             rows: out_rows,
@@ -110,17 +102,38 @@ impl Image {
         )
     }
 
+    /// Bilinear sample at `(v, u)` inside the image (`0 <= v <= rows - 1`, same for `u`):
+    /// no clamping, and truncation for the floor.
+    #[inline]
+    pub fn sample_inside(&self, v: f32, u: f32) -> f32 {
+        let (v0, u0) = (v as usize, u as usize);
+        let (v1, u1) = ((v0 + 1).min(self.rows - 1), (u0 + 1).min(self.cols - 1));
+        let (fv, fu) = (v - v0 as f32, u - u0 as f32);
+        let (a, b) = (self.at(v0, u0), self.at(v0, u1));
+        let (c, d) = (self.at(v1, u0), self.at(v1, u1));
+        let top = a + fu * (b - a);
+        let bottom = c + fu * (d - c);
+        top + fv * (bottom - top)
+    }
+
     /// Bilinear sample at `(v, u)`, border replicated.
     #[inline]
     pub fn sample(&self, v: f32, u: f32) -> f32 {
+        // NaN clamps to NaN, then casts to 0
         let v = v.clamp(0.0, (self.rows - 1) as f32);
         let u = u.clamp(0.0, (self.cols - 1) as f32);
-        let (v0, u0) = (v.floor() as usize, u.floor() as usize);
-        let (v1, u1) = ((v0 + 1).min(self.rows - 1), (u0 + 1).min(self.cols - 1));
-        let (fv, fu) = (v - v0 as f32, u - u0 as f32);
-        let top = self.at(v0, u0) + fu * (self.at(v0, u1) - self.at(v0, u0));
-        let bottom = self.at(v1, u0) + fu * (self.at(v1, u1) - self.at(v1, u0));
-        top + fv * (bottom - top)
+        self.sample_inside(v, u)
+    }
+}
+
+/// `x` rounded down, without a libm call on baseline x86-64 (`|x| < 2^31`).
+#[inline]
+pub fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
     }
 }
 
@@ -187,6 +200,10 @@ mod tests {
         };
         assert!((img.sample(0.5, 0.5) - 1.5).abs() < 1e-6);
         assert!((img.sample(5.0, -1.0) - 2.0).abs() < 1e-6);
+        assert!((img.sample_inside(1.0, 0.25) - 2.25).abs() < 1e-6);
+        for x in [-2.5f32, -2.0, -0.1, 0.0, 0.7, 3.0, 1e6] {
+            assert_eq!(floor(x), x.floor(), "{x}");
+        }
     }
 
     #[test]

@@ -3,12 +3,12 @@
 //! returns to the start.
 
 use crate::features::{corners, CornerParams};
-use crate::image::{pyramid, Image};
+use crate::image::{floor, pyramid, Image};
 
 /// Parameters of the tracker.
 #[derive(Debug, Clone, Copy)]
 pub struct TrackParams {
-    /// Half side of the square window.
+    /// Half side of the square window (at most 4).
     pub radius: usize,
     /// Pyramid levels at most, counted from the finest tracked one (the coarsest side
     /// stays >= 12).
@@ -90,7 +90,7 @@ impl MapPair {
         };
         let first = Levels::new(h0, rows, cols, params.levels, finest);
         let second = Levels::new(h1, rows, cols, params.levels, finest);
-        let corners = corners(&first.images[0], &params.corners)
+        let corners = corners(&first.images[0], &first.gradients[0], &params.corners)
             .iter()
             .map(|c| [c.u as f32, c.v as f32])
             .collect();
@@ -100,6 +100,28 @@ impl MapPair {
             unit: (1u32 << finest) as f32,
             corners,
         }
+    }
+
+    /// `h` (full-map pixels) refined by direct alignment of the finest tracked levels.
+    pub fn refine_direct(
+        &self,
+        h: &crate::homography::Homography,
+        params: &crate::direct::DirectParams,
+    ) -> crate::homography::Homography {
+        let unit = f64::from(self.unit);
+        let to_level =
+            nalgebra::Matrix3::new(1.0 / unit, 0.0, 0.0, 0.0, 1.0 / unit, 0.0, 0.0, 0.0, 1.0);
+        let to_full = nalgebra::Matrix3::new(unit, 0.0, 0.0, 0.0, unit, 0.0, 0.0, 0.0, 1.0);
+        let level = to_level * h * to_full;
+        let refined = crate::direct::refine_direct(
+            &self.first.images[0],
+            &self.first.gradients[0],
+            &self.second.images[0],
+            &level,
+            params,
+        );
+        let full = to_full * refined * to_level;
+        full / full[(2, 2)]
     }
 
     /// Corners tracked from the first map into the second. Without `guide` the tracks start
@@ -144,7 +166,7 @@ impl MapPair {
             };
             let q = [p[0] + d[0], p[1] + d[1]];
             let q_cell = [q[0].round(), q[1].round()];
-            let back_levels = levels.min(2);
+            let back_levels = levels.min(1);
             let Some(b) = track(second, first, q_cell, [-d[0], -d[1]], back_levels, params) else {
                 continue;
             };
@@ -178,6 +200,9 @@ pub fn correspondences(
 /// mostly flat map out of the overlap).
 fn global_shift(a: &Image, b: &Image, search: isize) -> [isize; 2] {
     let (rows, cols) = (a.rows as isize, a.cols as isize);
+    // sums and sums of squares over any rectangle from summed-area tables; only the cross
+    // term needs a pass per shift
+    let (ta, tb) = (SummedArea::new(a), SummedArea::new(b));
     let mut best = ([0, 0], f32::NEG_INFINITY);
     for dv in -search..=search {
         for du in -search..=search {
@@ -186,17 +211,14 @@ fn global_shift(a: &Image, b: &Image, search: isize) -> [isize; 2] {
             if v1 - v0 < rows / 2 || u1 - u0 < cols / 2 {
                 continue;
             }
-            let (mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0f32, 0.0, 0.0, 0.0, 0.0);
+            let (ra, rb) = ([v0, v1, u0, u1], [v0 + dv, v1 + dv, u0 + du, u1 + du]);
+            let ([sa, saa], [sb, sbb]) = (ta.sums(ra), tb.sums(rb));
+            let mut sab = 0.0f32;
             for v in v0..v1 {
-                for u in u0..u1 {
-                    let x = a.at(v as usize, u as usize);
-                    let y = b.at((v + dv) as usize, (u + du) as usize);
-                    sa += x;
-                    sb += y;
-                    saa += x * x;
-                    sbb += y * y;
-                    sab += x * y;
-                }
+                let x = &a.data[(v * cols + u0) as usize..(v * cols + u1) as usize];
+                let start = ((v + dv) * cols + u0 + du) as usize;
+                let y = &b.data[start..start + x.len()];
+                sab += x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>();
             }
             let n = ((v1 - v0) * (u1 - u0)) as f32;
             let cov = sab - sa * sb / n;
@@ -210,6 +232,37 @@ fn global_shift(a: &Image, b: &Image, search: isize) -> [isize; 2] {
         }
     }
     best.0
+}
+
+/// Summed-area tables of an image and of its square, `(rows + 1) x (cols + 1)`, in f64
+/// (f32 would lose the small differences of large sums).
+struct SummedArea {
+    cols: usize,
+    sum: Vec<[f64; 2]>,
+}
+
+impl SummedArea {
+    fn new(img: &Image) -> Self {
+        let cols = img.cols + 1;
+        let mut sum = vec![[0.0; 2]; (img.rows + 1) * cols];
+        for v in 0..img.rows {
+            let mut row = [0.0f64; 2];
+            for u in 0..img.cols {
+                let x = f64::from(img.at(v, u));
+                row = [row[0] + x, row[1] + x * x];
+                let above = sum[v * cols + u + 1];
+                sum[(v + 1) * cols + u + 1] = [above[0] + row[0], above[1] + row[1]];
+            }
+        }
+        Self { cols, sum }
+    }
+
+    /// `[sum, sum of squares]` over rows `v0..v1` and columns `u0..u1`.
+    fn sums(&self, [v0, v1, u0, u1]: [isize; 4]) -> [f32; 2] {
+        let at = |v: isize, u: isize| self.sum[v as usize * self.cols + u as usize];
+        let (a, b, c, d) = (at(v1, u1), at(v0, u1), at(v1, u0), at(v0, u0));
+        [0, 1].map(|k| (a[k] - b[k] - c[k] + d[k]) as f32)
+    }
 }
 
 /// Displacement `(du, dv)` of the window around `p` (cells of the finest level) from `from` to `to`,
@@ -262,7 +315,7 @@ fn track(
 }
 
 /// Largest window side (`2 radius + 1`) the tracker supports.
-const MAX_SIDE: usize = 15;
+const MAX_SIDE: usize = 9;
 
 /// Lucas-Kanade on one level: the template is the window of `image` at integer `centre`, its
 /// gradients fixed; `target` is sampled bilinearly at the window shifted by `d`.
@@ -322,7 +375,7 @@ fn window_errors(
     origin: [usize; 2],
     d: [f32; 2],
 ) -> (f32, f32) {
-    let (fu, fv) = (d[0].floor(), d[1].floor());
+    let (fu, fv) = (floor(d[0]), floor(d[1]));
     let (wu, wv) = (d[0] - fu, d[1] - fv);
     let base_u = origin[0] as isize + fu as isize;
     let base_v = origin[1] as isize + fv as isize;

@@ -275,7 +275,7 @@ fn estimate_params(ransac_threshold: f64, seed: u64, model: &str) -> PyResult<Es
 
 /// Homography between two height maps and its inlier ratio.
 #[pyfunction]
-#[pyo3(signature = (h0, h1, ransac_threshold=1.0, seed=0, model="rigid"))]
+#[pyo3(signature = (h0, h1, ransac_threshold=1.0, seed=0, model="homography"))]
 fn estimate_homography<'py>(
     py: Python<'py>,
     h0: &Bound<'py, PyAny>,
@@ -310,7 +310,7 @@ fn estimate_homography<'py>(
 
 /// The coarse forecast `(steps, X, Y, Z)` of a history `(T, X, Y, Z)`, or `(B, steps, ...)`.
 #[pyfunction]
-#[pyo3(signature = (history, steps=4, motion="last-pair", ego_motion=None, ransac_threshold=1.0, seed=0, threads=None, model="rigid"))]
+#[pyo3(signature = (history, steps=4, motion="last-pair", ego_motion=None, ransac_threshold=1.0, seed=0, threads=None, model="homography"))]
 #[allow(clippy::too_many_arguments)]
 fn forecast<'py>(
     py: Python<'py>,

@@ -12,11 +12,10 @@ use crate::FREE;
 /// Exact ties (a source coordinate of k + 0.5 to the last bit) may round otherwise than in a
 /// given OpenCV version; everywhere else the result is OpenCV's.
 pub fn warp_frame(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
-    let affine = inv[(2, 0)] == 0.0 && inv[(2, 1)] == 0.0 && inv[(2, 2)] != 0.0;
-    match (grid.z, affine) {
-        (16, true) => warp_affine::<16>(vol, grid, inv, out),
-        (16, false) => warp_columns::<16>(vol, grid, inv, out),
-        _ => warp_any(vol, grid, inv, out),
+    if grid.z == 16 {
+        warp_columns::<16>(vol, grid, inv, out);
+    } else {
+        warp_any(vol, grid, inv, out);
     }
 }
 
@@ -57,96 +56,57 @@ fn row_start(inv: &Homography, v: usize) -> [f64; 3] {
     ]
 }
 
-/// Affine maps (every rigid motion): along a row the source moves by a constant step, so
-/// the columns whose source is surely inside are found once per row and copied unchecked.
-fn warp_affine<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
-    let (src, _) = vol.as_chunks::<Z>();
-    let (dst, _) = out.as_chunks_mut::<Z>();
-    let scale = 1.0 / inv[(2, 2)];
-    let (du, dv) = (inv[(0, 0)] * scale, inv[(1, 0)] * scale);
-    let (cols, rows) = (grid.y as u32, grid.x as u32);
-    let checked = |us: f64, vs: f64| -> [u8; Z] {
-        let finite = us.abs() < 1e9 && vs.abs() < 1e9; // false for NaN too
-                                                       // negative values wrap to large u32 and fail the range test
-        let ui = (us + MAGIC).to_bits() as u32;
-        let vi = (vs + MAGIC).to_bits() as u32;
-        if finite && ui < cols && vi < rows {
-            src.get(vi as usize * grid.y + ui as usize)
-                .copied()
-                .unwrap_or([FREE; Z])
-        } else {
-            [FREE; Z]
-        }
-    };
-    for (v, row) in dst.chunks_exact_mut(grid.y).enumerate() {
-        let start = row_start(inv, v);
-        let (u0, v0) = (start[0] * scale, start[1] * scale);
-        let (a, b) = inside_span(u0, du, grid.y, row.len());
-        let (c, d) = inside_span(v0, dv, grid.x, row.len());
-        let (first, last) = (a.max(c), b.min(d).max(a.max(c)));
-        let at = |u: usize| (u0 + du * u as f64, v0 + dv * u as f64);
-        let (head, rest) = row.split_at_mut(first);
-        let (middle, tail) = rest.split_at_mut(last - first);
-        for (u, column) in head.iter_mut().enumerate() {
-            let (us, vs) = at(u);
-            *column = checked(us, vs);
-        }
-        let mut uf = first as f64; // an f64 counter: u64 -> f64 conversions are slow on x86-64
-        for column in middle.iter_mut() {
-            let (us, vs) = (u0 + du * uf, v0 + dv * uf);
-            let (ui, vi) = ((us + MAGIC).to_bits() as u32, (vs + MAGIC).to_bits() as u32);
-            *column = src[vi as usize * grid.y + ui as usize];
-            uf += 1.0;
-        }
-        for (u, column) in (last..).zip(tail.iter_mut()) {
-            let (us, vs) = at(u);
-            *column = checked(us, vs);
-        }
+/// Source cells of one output row (`grid.cells()` where the source is outside), in
+/// OpenCV's arithmetic, branch-free in f64 so that it vectorises; `us[u] = u as f64`.
+#[inline(always)]
+fn row_sources(inv: &Homography, start: [f64; 3], grid: Grid, us: &[f64], sources: &mut [u32]) {
+    let (cols, max_u, max_v) = (grid.y as f64, grid.y as f64 - 1.0, grid.x as f64 - 1.0);
+    let outside = grid.cells() as f64;
+    let (a, c, g) = (inv[(0, 0)], inv[(1, 0)], inv[(2, 0)]);
+    for (s, &uf) in sources.iter_mut().zip(us) {
+        let w = start[2] + g * uf;
+        let reciprocal = 1.0 / w;
+        let scale = if w != 0.0 { reciprocal } else { 0.0 };
+        let x = (start[0] + a * uf) * scale;
+        let y = (start[1] + c * uf) * scale;
+        // round half to even (exact for |x| < 2^51; larger, NaN and inf fail the range test)
+        let (ru, rv) = ((x + MAGIC) - MAGIC, (y + MAGIC) - MAGIC);
+        let inside = (ru >= 0.0) & (ru <= max_u) & (rv >= 0.0) & (rv <= max_v);
+        let index = if inside { rv * cols + ru } else { outside };
+        *s = (index + MAGIC).to_bits() as u32;
     }
 }
 
-/// Columns `first..last` of a row of `len` where `start + step * u` rounds safely inside
-/// `0..n` (a margin of 0.01 cell and one column on each side against rounding error).
-fn inside_span(start: f64, step: f64, n: usize, len: usize) -> (usize, usize) {
-    let (lo, hi) = (-0.49, n as f64 - 0.51);
-    if !(start.is_finite() && step.is_finite()) {
-        return (0, 0);
-    }
-    let (from, to) = if step == 0.0 {
-        if start >= lo && start <= hi {
-            (0.0, len as f64)
-        } else {
-            return (0, 0);
-        }
-    } else {
-        let (a, b) = ((lo - start) / step, (hi - start) / step);
-        if step > 0.0 {
-            (a, b)
-        } else {
-            (b, a)
-        }
-    };
-    let first = from.max(0.0).ceil() + 1.0;
-    let last = to.min(len as f64).floor() - 1.0;
-    if first < last && first.is_finite() && last.is_finite() {
-        (first as usize, last as usize)
-    } else {
-        (0, 0)
-    }
-}
-
-/// Columns of `Z` levels moved as arrays (no `memcpy` call per column).
+/// Columns of `Z` levels moved as arrays (no `memcpy` call per column): the source cells of
+/// a row first, then one gather.
 fn warp_columns<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
     let (src, _) = vol.as_chunks::<Z>();
     let (dst, _) = out.as_chunks_mut::<Z>();
+    // f64 column numbers: u64 -> f64 conversions are slow on x86-64
+    let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
+    let mut sources = vec![0u32; grid.y];
     for (v, row) in dst.chunks_exact_mut(grid.y).enumerate() {
-        let start = row_start(inv, v);
-        for (u, column) in row.iter_mut().enumerate() {
-            *column = match source_index(inv, start, u, grid) {
-                Some(i) => src[i],
-                None => [FREE; Z],
-            };
+        row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
+        for (column, &s) in row.iter_mut().zip(&sources) {
+            *column = *src.get(s as usize).unwrap_or(&[FREE; Z]);
         }
+    }
+}
+
+/// Appends the warp of one validated frame of 16 levels to `out` (the columns written once,
+/// with no zero fill before).
+pub fn warp_frame_append(vol: &[u8], grid: Grid, inv: &Homography, out: &mut Vec<[u8; 16]>) {
+    let (src, _) = vol.as_chunks::<16>();
+    let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
+    let mut sources = vec![0u32; grid.y];
+    out.reserve(grid.cells());
+    for v in 0..grid.x {
+        row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
+        out.extend(
+            sources
+                .iter()
+                .map(|&s| *src.get(s as usize).unwrap_or(&[FREE; 16])),
+        );
     }
 }
 
@@ -253,34 +213,29 @@ mod tests {
     }
 
     #[test]
-    fn inside_spans_stay_inside() {
-        for (start, step) in [
-            (-5.3, 0.97),
-            (150.2, -1.01),
-            (3.0, 0.0),
-            (-3.0, 0.0),
-            (0.2, 1e-9),
-        ] {
-            let (first, last) = inside_span(start, step, 100, 120);
-            for u in first..last {
-                let x = start + step * u as f64;
-                assert!((-0.49..=99.49).contains(&x), "{start} {step} {u}: {x}");
-            }
-        }
-        assert_eq!(inside_span(3.0, 0.0, 100, 120), (1, 119));
-        assert_eq!(inside_span(f64::NAN, 1.0, 100, 120), (0, 0));
-    }
-
-    #[test]
-    fn affine_and_general_paths_agree() {
+    fn fast_path_equals_the_per_cell_formula() {
         let grid = Grid::new("vol", 23, 31, 16).unwrap();
         let vol = ramp(grid);
-        let h = Homography::new(0.9613, -0.2756, 3.31, 0.2756, 0.9613, -2.13, 0.0, 0.0, 1.0);
-        let inv = h.try_inverse().unwrap();
-        let (mut fast, mut general) = (vec![0u8; vol.len()], vec![0u8; vol.len()]);
-        warp_affine::<16>(&vol, grid, &inv, &mut fast);
-        warp_columns::<16>(&vol, grid, &inv, &mut general);
-        assert_eq!(fast, general);
+        for h in [
+            Homography::new(0.9613, -0.2756, 3.31, 0.2756, 0.9613, -2.13, 0.0, 0.0, 1.0),
+            Homography::new(1.01, -0.05, -4.2, 0.04, 0.98, 6.7, 2e-3, -1e-3, 1.0),
+        ] {
+            let inv = h.try_inverse().unwrap();
+            let mut fast = vec![0u8; vol.len()];
+            warp_columns::<16>(&vol, grid, &inv, &mut fast);
+            let (z, mut slow) = (grid.z, vec![0u8; vol.len()]);
+            for (i, column) in slow.chunks_exact_mut(z).enumerate() {
+                let start = row_start(&inv, i / grid.y);
+                match source_index(&inv, start, i % grid.y, grid) {
+                    Some(j) => column.copy_from_slice(&vol[j * z..(j + 1) * z]),
+                    None => column.fill(FREE),
+                }
+            }
+            assert_eq!(fast, slow);
+            let mut appended = Vec::new();
+            warp_frame_append(&vol, grid, &inv, &mut appended);
+            assert_eq!(appended.into_flattened(), fast);
+        }
     }
 
     #[test]
