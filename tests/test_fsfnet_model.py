@@ -292,3 +292,13 @@ def test_history_traj_from_the_engine_follows_a_known_drive() -> None:
     traj = estimate_history_traj(frames[None])[0]
     expected = np.stack([0.8 * np.arange(-3, 1), np.zeros(HISTORY)], axis=-1)
     np.testing.assert_allclose(traj, expected, atol=0.05)
+
+
+def test_bad_device_names_raise_input_errors() -> None:
+    from fsfnet.models.fsfnet import _default_device
+
+    with pytest.raises(InputError, match="device"):
+        _default_device("bogus")
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA"):
+            _default_device("cuda")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 import fsfnet
@@ -37,3 +39,23 @@ def test_cli_version(capsys: pytest.CaptureFixture[str]) -> None:
         main(["--version"])
     assert exit_info.value.code == 0
     assert fsfnet.__version__ in capsys.readouterr().out
+
+
+def test_override_values_are_type_checked() -> None:
+    config = FSFNetConfig.preset("tiny")
+    with pytest.raises(fsfnet.InputError, match=r"data\.grid"):
+        config.override(["data.grid=5"])
+    with pytest.raises(fsfnet.InputError, match=r"data\.history"):
+        config.override(["data.history=four"])
+    assert config.override(["data.grid=[64, 64, 16]"]).data.grid == (64, 64, 16)
+
+
+def test_cli_reports_file_errors_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    code = main(["synth", "--out", str(blocker / "data"), "--scenes", "1", "--frames", "8"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "error" in err and "Traceback" not in err

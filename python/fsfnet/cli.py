@@ -48,6 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     except FsfnetError as err:
         print(f"fsfnet {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        where = f" {err.filename}" if err.filename else ""
+        print(
+            f"fsfnet {args.command}: error: cannot use{where}: {err.strerror or err}",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:
         print(f"fsfnet {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -110,8 +110,40 @@ def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
         part = _PART_TYPES.get(name) if cls is FSFNetConfig else None
         if part is not None:
             values[name] = _from_dict(part, value, f"{where}.{name}")
-        elif isinstance(value, list):
-            values[name] = tuple(value)
         else:
-            values[name] = value
+            values[name] = _checked(value, _default_of(known[name]), f"{where}.{name}")
     return cls(**values)
+
+
+def _default_of(f: dataclasses.Field[Any]) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _checked(value: Any, default: Any, where: str) -> Any:
+    """``value`` converted to the kind of ``default`` (bool, int, float, str, tuple)."""
+    if default is None:
+        return tuple(value) if isinstance(value, list) else value
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (list, tuple))
+        if ok and default:
+            value = tuple(_checked(v, default[0], where) for v in value)
+    else:
+        ok = True
+    if not ok:
+        raise InputError(
+            f"{where} must be a {type(default).__name__} like {default!r}, got {value!r}"
+        )
+    return value

@@ -87,6 +87,10 @@ pub fn forecast(
     Ok(out)
 }
 
+/// The longest forecast accepted: 1000 steps is 500 s at 2 Hz, far past any use, and it keeps
+/// the output size from overflowing or exhausting memory.
+pub const MAX_STEPS: usize = 1000;
+
 fn check_forecast_input(
     history: &[u8],
     batch: usize,
@@ -95,8 +99,14 @@ fn check_forecast_input(
     params: &ForecastParams,
     ego: Option<&[Homography]>,
 ) -> Result<()> {
-    if params.steps == 0 {
-        return Err(InputError::new("steps", "expected an integer >= 1, got 0"));
+    if params.steps == 0 || params.steps > MAX_STEPS {
+        return Err(InputError::new(
+            "steps",
+            format!(
+                "expected an integer in 1..={MAX_STEPS}, got {}",
+                params.steps
+            ),
+        ));
     }
     let needed = if ego.is_some() { 1 } else { 2 };
     if frames < needed {
@@ -325,6 +335,16 @@ mod tests {
             "history"
         );
         let two: Vec<u8> = [0, 1].iter().flat_map(|&s| frame(s)).collect();
+        let huge = ForecastParams {
+            steps: MAX_STEPS + 1,
+            ..p
+        };
+        assert_eq!(
+            forecast(&two, 1, 2, g, &huge, None)
+                .expect_err("too many steps")
+                .argument,
+            "steps"
+        );
         let zero = ForecastParams { steps: 0, ..p };
         assert_eq!(
             forecast(&two, 1, 2, g, &zero, None).unwrap_err().argument,

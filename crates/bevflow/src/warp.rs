@@ -125,9 +125,9 @@ fn warp_any(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
 }
 
 /// Warps every frame of `(N, X, Y, Z)` labels by `h`, frames in parallel.
-/// Labels are not inspected (a warp only moves them).
 pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
     frame_count("vol", vols, grid)?;
+    crate::grid::check_labels("vol", vols)?;
     let inv = inverse_unscaled("H", h)?;
     let mut out = vec![FREE; vols.len()];
     out.par_chunks_mut(grid.voxels())
@@ -166,6 +166,13 @@ mod tests {
         let grid = Grid::new("vol", 5, 7, 3).unwrap();
         let vol = ramp(grid);
         assert_eq!(warp(&vol, grid, &Homography::identity()).unwrap(), vol);
+    }
+
+    #[test]
+    fn labels_above_free_are_refused() {
+        let grid = Grid::new("vol", 2, 2, 1).unwrap();
+        let err = warp(&[0, 18, 3, 17], grid, &Homography::identity()).unwrap_err();
+        assert_eq!(err.argument, "vol");
     }
 
     #[test]

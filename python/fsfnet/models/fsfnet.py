@@ -128,9 +128,10 @@ class FSFNet(nn.Module):
             else:
                 traj_in = _as_numpy(history_traj, "history_traj").astype(np.float32)
                 traj_in = traj_in[None] if single else traj_in
-        motion = ego_motion
-        if ego_motion is not None and single:
-            motion = np.asarray(ego_motion, dtype=np.float64)[None]
+        motion = None
+        if ego_motion is not None:
+            motion = _as_float64(ego_motion, "ego_motion")
+            motion = motion[None] if single else motion
         labels, traj = self._run(frames, variant, motion, traj_in)
 
         if isinstance(history, Tensor):
@@ -267,7 +268,9 @@ class FSFNet(nn.Module):
         try:
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as err:  # torch raises several types for a file it cannot read
-            raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
+            raise CheckpointError(
+                f"cannot read checkpoint {path}: not a torch checkpoint ({type(err).__name__})"
+            ) from err
         try:
             return cls.from_checkpoint(checkpoint, device)
         except CheckpointError as err:
@@ -356,6 +359,15 @@ def _as_numpy(value: Any, name: str) -> np.ndarray:
     raise InputError(f"{name} must be a numpy array or a torch tensor, got {type(value).__name__}")
 
 
+def _as_float64(value: Any, name: str) -> np.ndarray:
+    if isinstance(value, Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{name} must be an array of numbers, got {type(value).__name__}") from err
+
+
 def _to_labels(labels: Tensor) -> np.ndarray:
     return labels.to(torch.uint8).cpu().numpy()
 
@@ -363,4 +375,10 @@ def _to_labels(labels: Tensor) -> np.ndarray:
 def _default_device(device: str | torch.device | None) -> torch.device:
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        chosen = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise InputError(f"device must be cpu, cuda or cuda:N, got {device!r}") from err
+    if chosen.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} was asked for but no CUDA device is available")
+    return chosen
