@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import cv2
 import numpy as np
 import pytest
@@ -412,3 +414,28 @@ def test_bad_input_raises_a_named_input_error(call, argument: str) -> None:  # t
 def test_input_error_is_a_value_error() -> None:
     with pytest.raises(ValueError, match="steps"):
         bevflow.forecast(HISTORY, steps=0)
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+DEVICES = ["cpu"] + (["cuda"] if importlib.util.find_spec("torch") and _cuda() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_torch_tensors_are_accepted(device: str) -> None:
+    import torch
+
+    h = np.array([[1.0, 0.1, 2.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+    # requires_grad: np.asarray alone raises on it; a CUDA tensor it cannot read at all
+    h_t = torch.tensor(h, device=device, requires_grad=True)
+    np.testing.assert_array_equal(bevflow.flow(h_t, (6, 5)), bevflow.flow(h, (6, 5)))
+    history = np.random.default_rng(4).integers(0, FREE + 1, (3, 16, 16, 4)).astype(np.uint8)
+    vol_t = torch.from_numpy(history[0]).to(device)
+    np.testing.assert_array_equal(bevflow.warp(vol_t, h_t), bevflow.warp(history[0], h))
+    np.testing.assert_array_equal(bevflow.height_map(vol_t), bevflow.height_map(history[0]))
+    history_t = torch.from_numpy(history).to(device)
+    np.testing.assert_array_equal(bevflow.forecast(history_t), bevflow.forecast(history))

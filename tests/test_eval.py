@@ -123,6 +123,16 @@ def test_learned_method_needs_a_checkpoint() -> None:
         build_method("fsfnet")
 
 
+@pytest.mark.parametrize("checkpoint", [None, "/nonexistent.pt"])
+def test_unknown_method_lists_the_valid_names(checkpoint: str | None) -> None:
+    with pytest.raises(InputError, match="unknown method 'bogus'") as info:
+        build_method("bogus", checkpoint)
+    message = str(info.value)
+    assert "needs a checkpoint" not in message
+    for valid in ("copy", "bevflow", "bevflow-cv", "fsfnet", "vq-mamba", "no-fusion"):
+        assert valid in message
+
+
 @pytest.mark.skipif(not hasattr(bevflow, "forecast"), reason="BEV-flow engine not built yet")
 def test_bevflow_runs_on_a_real_sample(dataset: Path) -> None:
     windows = OccWindows(dataset, "val", 4, 4, grid=GRID)
@@ -196,6 +206,8 @@ def test_eval_command_end_to_end(dataset: Path, tmp_path: Path) -> None:
         rows = list(csv.DictReader(handle))
     miou_row = next(r for r in rows if r["metric"] == "miou" and r["horizon"] == "1")
     assert float(miou_row["value"]) == pytest.approx(expected.horizons[0].miou)
+    assert all((r["protocol"], r["history"], r["future"]) == ("occworld", "4", "4") for r in rows)
+    assert {r["kind"] for r in rows} == {"occupancy", "planning"}
     assert (out / "sample_000_bev.png").stat().st_size > 10_000
     assert (out / "sample_000_3d.png").stat().st_size > 10_000
 
@@ -261,3 +273,28 @@ def test_agent_boxes_count_as_obstacles() -> None:
     assert evaluate([batch], [CopyLast()], progress=False).planning[
         "constant-velocity"
     ].collision_at["1s"] == pytest.approx(0.0)
+
+
+def test_data_sizes_default_to_the_checkpoints(dataset: Path, tmp_path: Path) -> None:
+    import argparse
+
+    import torch
+
+    from fsfnet.errors import CheckpointError
+    from fsfnet.evaluate.command import add_arguments, open_data
+
+    checkpoint = tmp_path / "model.pt"
+    torch.save({"config": {"data": {"history": 3, "future": 2, "grid": list(GRID)}}}, checkpoint)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--data", str(dataset), "--checkpoint", str(checkpoint)]
+    windows = open_data(parser.parse_args(base))
+    assert (windows.history, windows.future, windows.grid) == (3, 2, GRID)
+    windows = open_data(parser.parse_args([*base, "--future", "1"]))
+    assert (windows.history, windows.future) == (3, 1)
+    # no checkpoint: the paper's 4 + 4 on a 200 x 200 x 16 grid (this dataset's files differ)
+    windows = open_data(parser.parse_args(["--data", str(dataset)]))
+    assert (windows.history, windows.future, windows.grid) == (4, 4, (200, 200, 16))
+    torch.save({"model": {}}, checkpoint)
+    with pytest.raises(CheckpointError, match=r"model\.pt"):
+        open_data(parser.parse_args(base))

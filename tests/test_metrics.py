@@ -207,6 +207,22 @@ def test_confusion_helper_and_bad_input() -> None:
         OccupancyMetrics(horizons=2).update(_free((1,) * 5), _free((1,) * 5))
 
 
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.full((1, 1, 2, 1, 1), -1, np.int64),  # negative: would wrap or crash bincount
+        np.full((1, 1, 2, 1, 1), 3.0, np.float32),  # float labels
+        torch.full((1, 1, 2, 1, 1), -1, dtype=torch.int64),
+        torch.full((1, 1, 2, 1, 1), 3.0),
+    ],
+)
+def test_labels_must_be_non_negative_integers(bad: object) -> None:
+    with pytest.raises(InputError, match="pred"):
+        OccupancyMetrics(horizons=1).update(bad, _free((1, 1, 2, 1, 1)))  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="gt"):
+        OccupancyMetrics(horizons=1).update(_free((1, 1, 2, 1, 1)), bad)  # type: ignore[arg-type]
+
+
 def test_torch_path_equals_numpy_path() -> None:
     from fsfnet.metrics import _confusion
 

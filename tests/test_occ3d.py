@@ -164,8 +164,14 @@ def test_corrupt_files_are_named(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="scene-a-tok002"):
         load_labels(victim, GRID)
     pkl = tmp_path / info_file_name("train")
-    pkl.write_bytes(b"garbage")
-    with pytest.raises(DataError, match=info_file_name("train")):
+    for junk in (b"garbage", b"garbage\n"):  # the second makes pickle raise ValueError
+        pkl.write_bytes(junk)
+        with pytest.raises(DataError, match=info_file_name("train")):
+            OccWindows(tmp_path, "train", grid=GRID)
+    bad_pose = {"token": "t0", "ego2global_translation": "abc", "ego2global_rotation": [1, 0, 0, 0]}
+    with open(pkl, "wb") as handle:
+        pickle.dump({"infos": {"scene-a": [bad_pose]}}, handle)
+    with pytest.raises(DataError, match=r"(?s)train.*scene-a.*t0"):
         OccWindows(tmp_path, "train", grid=GRID)
     with open(pkl, "wb") as handle:
         pickle.dump({"infos": {"scene-a": [{"token": "x"}]}}, handle)
@@ -189,6 +195,10 @@ def test_bad_arguments_and_empty_splits(tmp_path: Path) -> None:
         OccWindows(tmp_path, "train", grid=GRID)
     with pytest.raises(DataError, match="shape"):
         OccWindows(tmp_path, "train", history=2, future=1, grid=(8, 6, 16))[0]
+    with open(tmp_path / info_file_name("val"), "wb") as handle:
+        pickle.dump({"infos": {}, "metadata": {}}, handle)
+    with pytest.raises(DataError, match=r"split 'val' in .* has no scenes"):
+        OccWindows(tmp_path, "val", grid=GRID)
 
 
 def test_reads_a_synthetic_dataset(tmp_path: Path) -> None:

@@ -142,3 +142,39 @@ def test_bad_trajectories_are_refused() -> None:
         l2_per_step(np.full((1, 4, 2), np.nan), np.zeros((1, 4, 2)))
     with pytest.raises(InputError, match="steps"):
         PlanningMetrics(steps=3).update(np.zeros((1, 4, 2)), np.zeros((1, 4, 2)), None)
+
+
+def _devices() -> list[str]:
+    import torch
+
+    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", _devices())
+def test_torch_tensors_are_accepted(device: str) -> None:
+    import torch
+
+    pred, gt = _straight(2.0), _straight(2.5)
+    obstacles = _obstacles(4, (1, 4.0, 0.0))
+    pred_t = torch.tensor(pred, device=device, requires_grad=True)  # np.asarray refuses grad
+    gt_t, obstacles_t = torch.tensor(gt, device=device), torch.tensor(obstacles, device=device)
+    np.testing.assert_allclose(l2_per_step(pred_t, gt_t), l2_per_step(pred, gt))
+    np.testing.assert_array_equal(
+        ego_collisions(pred_t, obstacles_t), ego_collisions(pred, obstacles)
+    )
+    np.testing.assert_allclose(headings(pred_t), headings(pred))
+    np.testing.assert_allclose(constant_velocity(pred_t, 3), constant_velocity(pred, 3))
+    volume = np.random.default_rng(1).integers(0, FREE + 1, (2, 6, 5, 4)).astype(np.uint8)
+    np.testing.assert_array_equal(
+        obstacle_map(torch.from_numpy(volume).to(device)), obstacle_map(volume)
+    )
+    boxes = np.array([[[1.0, 0.5, 0.3, 4.0, 2.0]]])
+    np.testing.assert_array_equal(
+        boxes_map(torch.tensor(boxes, device=device, requires_grad=True), GRID),
+        boxes_map(boxes, GRID),
+    )
+    metrics = PlanningMetrics(steps=4)
+    metrics.update(pred_t, gt_t, obstacles_t)
+    reference = PlanningMetrics(steps=4)
+    reference.update(pred, gt, obstacles)
+    assert metrics.compute().to_dict() == reference.compute().to_dict()

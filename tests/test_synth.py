@@ -247,7 +247,12 @@ def test_stats_on_hand_cases() -> None:
     target = np.array([4, 17, 4, 11, 17], np.uint8)
     iou, miou = copy_last_scores([(last, target)])
     assert np.isclose(iou, 100 * 2 / 4)  # occupied: TP 2 (4, 11), union 4
-    assert np.isclose(miou, 100 * (1 / 3 + 1) / 2)  # car 1/3, driveable 1
+    # OccWorld protocol: car 1/3, driveable 1, the 15 classes absent from the target 1 each
+    assert np.isclose(miou, 100 * (1 / 3 + 16) / 17)
+    # a target without any class: no NaN (and no RuntimeWarning, which pytest makes an error)
+    iou, miou = copy_last_scores([(np.full(4, FREE, np.uint8), np.full(4, FREE, np.uint8))])
+    assert (iou, miou) == (100.0, 100.0)
+    assert all(np.isnan(copy_last_scores([])))
 
 
 def test_cli_writes_a_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -274,6 +279,15 @@ def test_cli_writes_a_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert (tmp_path / info_file_name("val")).is_file() and (
         tmp_path / info_file_name("train")
     ).is_file()
-    assert "TV distance" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "TV distance" in printed and "Copy-Paste Next-1 IoU" in printed
+    assert "(occworld protocol" in printed
+    one = ["synth", "--out", str(tmp_path / "one"), "--scenes", "1", "--frames", "2"]
+    code = cli_main([*one, "--grid", "16", "16", "16", "--stats", "--clean"])
+    assert code == 0
+    captured = capsys.readouterr()
+    assert "split 'val' has no scenes" in captured.err
+    assert "val: no scenes" in captured.out
+    assert "train: 1 scenes" in captured.out and "occworld protocol" in captured.out
     assert cli_main(["synth", "--out", str(tmp_path), "--scenes", "0"]) == 2
     assert "--scenes" in capsys.readouterr().err

@@ -39,8 +39,15 @@ Motion = Literal["last-pair", "constant-velocity"]
 Model = Literal["homography", "rigid"]
 
 
+def _host(value: object) -> object:
+    """A torch tensor (any device) as a numpy array, without this module importing torch."""
+    if type(value).__module__.startswith("torch"):
+        return value.detach().cpu().numpy()  # type: ignore[attr-defined]
+    return value
+
+
 def _uint8(value: ArrayLike, name: str, form: str) -> np.ndarray:
-    array = np.asarray(value)
+    array = np.asarray(_host(value))
     if array.dtype != np.uint8:
         raise InputError(f"{name}: expected {form} of dtype uint8, got dtype {array.dtype}")
     return array
@@ -48,7 +55,7 @@ def _uint8(value: ArrayLike, name: str, form: str) -> np.ndarray:
 
 def _float64(value: ArrayLike, name: str, form: str) -> np.ndarray:
     try:
-        array = np.asarray(value)
+        array = np.asarray(_host(value))
     except (TypeError, ValueError) as error:
         raise InputError(f"{name}: expected {form}, got {type(value).__name__}") from error
     if array.dtype.kind not in "fiu":

@@ -262,8 +262,8 @@ def _confusion(pred: Array, gt: Array, valid: Array | None) -> np.ndarray:
     One ``bincount`` per horizon on the combined index ``gt * 18 + pred`` (uint16 on the
     CPU, int32 on a GPU), never a loop over classes.
     """
-    if int(pred.max()) >= NUM_LABELS or int(gt.max()) >= NUM_LABELS:
-        raise InputError(f"labels must be in 0..{NUM_LABELS - 1} (17 = free)")
+    _check_labels(pred, "pred")
+    _check_labels(gt, "gt")
     cells = NUM_LABELS * NUM_LABELS
     out = np.zeros((pred.shape[1], cells), dtype=np.int64)
     for h in range(pred.shape[1]):
@@ -278,6 +278,20 @@ def _confusion(pred: Array, gt: Array, valid: Array | None) -> np.ndarray:
                 index = index[np.asarray(valid[:, h])]
             out[h] = np.bincount(index.reshape(-1), minlength=cells)
     return out.reshape(-1, NUM_LABELS, NUM_LABELS)
+
+
+def _check_labels(labels: Array, name: str) -> None:
+    """Integer labels in 0..17, else :class:`InputError` naming ``name``."""
+    if isinstance(labels, torch.Tensor):
+        integer = not (labels.is_floating_point() or labels.is_complex())
+        integer = integer and labels.dtype != torch.bool
+    else:
+        integer = np.issubdtype(labels.dtype, np.integer)
+    if not integer:
+        raise InputError(f"{name} must hold integer labels (e.g. uint8), got dtype {labels.dtype}")
+    if labels.numel() if isinstance(labels, torch.Tensor) else labels.size:
+        if int(labels.min()) < 0 or int(labels.max()) >= NUM_LABELS:
+            raise InputError(f"{name} labels must be in 0..{NUM_LABELS - 1} (17 = free)")
 
 
 def _as_array(value: Array, name: str) -> Array:

@@ -35,6 +35,16 @@ EGO_CENTER_OFFSET_M = 0.5  # box centre ahead of the trajectory point (ST-P3 / U
 MIN_MOTION_M = 0.05  # below this step length the heading is kept from the step before
 
 
+def to_numpy(value: Any) -> Any:
+    """A torch tensor (on any device) as a numpy array; anything else unchanged.
+
+    Checks the type's module, so this file never imports torch itself.
+    """
+    if type(value).__module__.startswith("torch"):
+        return value.detach().cpu().numpy()
+    return value
+
+
 def l2_per_step(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Euclidean distance per sample and step: ``(B, F, 2)`` x 2 -> ``(B, F)``."""
     pred, gt = _check_traj(pred, "pred"), _check_traj(gt, "gt")
@@ -50,7 +60,7 @@ def headings(traj: np.ndarray, initial: float = 0.0) -> np.ndarray:
     step 0); where the ego barely moves the previous heading is kept, starting at
     ``initial`` (0: facing forward in the last history frame).
     """
-    traj = np.asarray(traj, dtype=np.float64)
+    traj = np.asarray(to_numpy(traj), dtype=np.float64)
     previous = np.concatenate([np.zeros_like(traj[..., :1, :]), traj[..., :-1, :]], axis=-2)
     delta = traj - previous
     angle = np.arctan2(delta[..., 1], delta[..., 0])
@@ -84,8 +94,8 @@ def box_mask(
     The box is ``length`` along the heading and ``width`` across, its centre
     ``forward_offset`` ahead of ``position``. Returns bool ``(..., X, Y)``.
     """
-    position = np.asarray(position, dtype=np.float64)
-    heading = np.asarray(heading, dtype=np.float64)
+    position = np.asarray(to_numpy(position), dtype=np.float64)
+    heading = np.asarray(to_numpy(heading), dtype=np.float64)
     cos, sin = np.cos(heading)[..., None, None], np.sin(heading)[..., None, None]
     dx = centers[..., 0] - position[..., 0, None, None]  # (..., X, Y)
     dy = centers[..., 1] - position[..., 1, None, None]
@@ -101,7 +111,7 @@ def obstacle_map(volume: np.ndarray, classes: tuple[int, ...] = OBSTACLE_CLASSES
     """
     lookup = np.zeros(256, dtype=bool)
     lookup[list(classes)] = True
-    return lookup[np.asarray(volume)].any(axis=-1)
+    return lookup[np.asarray(to_numpy(volume))].any(axis=-1)
 
 
 def boxes_map(
@@ -111,7 +121,7 @@ def boxes_map(
 
     Rows with a NaN are padding. Returns bool ``(..., X, Y)``.
     """
-    boxes = np.asarray(boxes, dtype=np.float64)
+    boxes = np.asarray(to_numpy(boxes), dtype=np.float64)
     if boxes.ndim < 2 or boxes.shape[-1] != 5:
         raise InputError(f"boxes must be (..., N, 5) x, y, yaw, length, width; got {boxes.shape}")
     centers = cell_centers(grid_xy, voxel_size)
@@ -132,7 +142,7 @@ def ego_collisions(
 ) -> np.ndarray:
     """Whether the ego box on ``traj (B, F, 2)`` hits ``obstacles (B, F, X, Y)``: ``(B, F)``."""
     traj = _check_traj(traj, "traj")
-    obstacles = np.asarray(obstacles, dtype=bool)
+    obstacles = np.asarray(to_numpy(obstacles), dtype=bool)
     if obstacles.ndim != 4 or obstacles.shape[:2] != traj.shape[:2]:
         raise InputError(
             f"obstacles must be (B, F, X, Y) matching traj {traj.shape[:2]}, got {obstacles.shape}"
@@ -243,7 +253,7 @@ class PlanningMetrics:
 
 
 def _check_traj(value: Any, name: str) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
+    array = np.asarray(to_numpy(value), dtype=np.float64)
     if array.ndim != 3 or array.shape[-1] != 2:
         raise InputError(f"{name} must be a (B, F, 2) trajectory in metres, got {array.shape}")
     if not np.isfinite(array).all():

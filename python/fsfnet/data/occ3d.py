@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from fsfnet.errors import DataError, InputError
+from fsfnet.errors import DataError, FsfnetError, InputError
 from fsfnet.geometry import pose_matrix, relative_motions, trajectory_in_frame
 from fsfnet.labels import FREE, GRID_SHAPE
 
@@ -71,7 +71,9 @@ def read_scenes(info_file: Path, gts_dir: Path) -> list[Scene]:
             data = pickle.load(handle)
     except FileNotFoundError as err:
         raise DataError(f"info pickle {info_file} does not exist") from err
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as err:
+    except FsfnetError:
+        raise
+    except Exception as err:  # a pickle of garbage can raise nearly anything
         raise DataError(f"cannot read info pickle {info_file}: {err}") from err
     infos = data.get("infos") if isinstance(data, dict) else None
     if not isinstance(infos, dict):
@@ -91,11 +93,13 @@ def _parse_frame(frame: Any, info_file: Path, scene: str, gts_dir: Path) -> Fram
         raise DataError(
             f"{info_file}: a frame of scene {scene!r} lacks one of {REQUIRED_FRAME_KEYS}"
         )
+    token = str(frame["token"])
     try:
         pose = pose_matrix(frame["ego2global_translation"], frame["ego2global_rotation"])
-    except InputError as err:
-        raise DataError(f"{info_file}: bad ego pose in scene {scene!r}: {err}") from err
-    token = str(frame["token"])
+    except Exception as err:  # InputError, or numpy failing on a non-numeric value
+        raise DataError(
+            f"{info_file}: bad ego pose in scene {scene!r}, frame {token!r}: {err}"
+        ) from err
     return Frame(token, gts_dir / scene / token / "labels.npz", pose)
 
 
@@ -167,6 +171,8 @@ class OccWindows:
         self.info_file = Path(info_file) if info_file else find_info_file(self.root, split)
         length = self.history + self.future
         all_scenes = read_scenes(self.info_file, gts_dir)
+        if not all_scenes:
+            raise DataError(f"split {split!r} in {self.info_file} has no scenes")
         self.scenes = [s for s in all_scenes if len(s.frames) >= length]
         short = [s.name for s in all_scenes if len(s.frames) < length]
         if short:

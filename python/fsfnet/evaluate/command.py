@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
-from fsfnet.errors import InputError
+from fsfnet.errors import CheckpointError, InputError
 from fsfnet.labels import GRID_SHAPE
 
 
@@ -28,15 +29,22 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint", default=None, help="FSF-Net checkpoint for learned methods")
     parser.add_argument("--device", default=None, help="torch device for learned methods")
-    parser.add_argument("--history", type=int, default=None, help="history frames (default 4)")
-    parser.add_argument("--future", type=int, default=None, help="future frames (default 4)")
+    parser.add_argument(
+        "--history",
+        type=int,
+        default=None,
+        help="history frames (default: the checkpoint's, else 4)",
+    )
+    parser.add_argument(
+        "--future", type=int, default=None, help="future frames (default: the checkpoint's, else 4)"
+    )
     parser.add_argument(
         "--grid",
         type=int,
         nargs=3,
-        default=list(GRID_SHAPE),
+        default=None,
         metavar=("X", "Y", "Z"),
-        help="frame shape of the dataset (default: 200 200 16)",
+        help="frame shape of the dataset (default: the checkpoint's, else 200 200 16)",
     )
     parser.add_argument(
         "--ego-motion",
@@ -64,22 +72,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vis", type=int, default=0, metavar="N", help="draw N samples")
 
 
+def checkpoint_data_config(path: str) -> dict[str, Any]:
+    """``history``, ``future`` and ``grid`` of the data config stored in a checkpoint.
+
+    Reads only the checkpoint dict (the model is built once, by :func:`build_methods`).
+    """
+    import torch
+
+    if not Path(path).is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        data = checkpoint["config"]["data"]
+        return {
+            "history": int(data["history"]),
+            "future": int(data["future"]),
+            "grid": tuple(int(g) for g in data["grid"]),
+        }
+    except Exception as err:  # torch raises several types; a foreign dict a KeyError...
+        raise CheckpointError(
+            f"cannot read the data config (history, future, grid) of checkpoint {path}: "
+            f"{type(err).__name__}: {err}"
+        ) from err
+
+
+def data_settings(args: argparse.Namespace) -> tuple[int, int, tuple[int, int, int]]:
+    """(history, future, grid): the flags given, else the checkpoint's, else 4, 4, 200x200x16."""
+    defaults: dict[str, Any] = {"history": 4, "future": 4, "grid": tuple(GRID_SHAPE)}
+    omitted = [k for k in defaults if getattr(args, k) is None]
+    if omitted and getattr(args, "checkpoint", None):
+        defaults = checkpoint_data_config(args.checkpoint)
+    history, future, grid = (
+        defaults[k] if getattr(args, k) is None else getattr(args, k) for k in defaults
+    )
+    return int(history), int(future), tuple(int(g) for g in grid)  # type: ignore[return-value]
+
+
 def open_data(args: argparse.Namespace) -> Any:
-    """The split's windows (defaults: 4 history + 4 future, the paper's)."""
+    """The split's windows; sizes from :func:`data_settings`."""
     from fsfnet.data.occ3d import OccWindows
 
-    history = 4 if args.history is None else args.history
-    future = 4 if args.future is None else args.future
+    history, future, grid = data_settings(args)
     if history < 2 or future < 1:
         raise InputError(f"--history must be >= 2 and --future >= 1, got {history}, {future}")
-    return OccWindows(
-        args.data,
-        args.split,
-        history,
-        future,
-        info_file=args.info_file,
-        grid=tuple(args.grid),
-    )
+    return OccWindows(args.data, args.split, history, future, info_file=args.info_file, grid=grid)
 
 
 def build_methods(args: argparse.Namespace) -> list[Any]:

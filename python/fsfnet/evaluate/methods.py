@@ -116,11 +116,18 @@ def build_method(
         return BEVFlow("bevflow", ego_motion=ego_motion)
     if name == "bevflow-cv":
         return BEVFlow("bevflow-cv", motion="constant-velocity", ego_motion=ego_motion)
+    from fsfnet.models.fsfnet import VARIANTS, FSFNet  # lazily: imports torch
+
+    learned = tuple(v for v in VARIANTS if v not in BASELINES)
+    if name not in learned:
+        raise InputError(
+            f"unknown method {name!r}; the baselines are {', '.join(BASELINES)} and the "
+            f"learned methods (with --checkpoint) are {', '.join(learned)}"
+        )
     if checkpoint is None:
         raise InputError(
             f"method {name!r} is learned and needs a checkpoint; the baselines are {BASELINES}"
         )
-    from fsfnet.models.fsfnet import FSFNet  # lazily: torch model, maybe not built yet
 
     model = FSFNet.load(checkpoint, device)
     return model.method(name, ego_motion=ego_motion)

@@ -27,6 +27,18 @@ PROTOCOL_NOTES: dict[str, str] = {
     "occ3d": "Occ3D protocol: voxels inside mask_camera; classes with an empty union skipped",
 }
 
+CSV_FIELDS: tuple[str, ...] = (
+    "protocol",
+    "history",
+    "future",
+    "method",
+    "kind",
+    "horizon",
+    "seconds",
+    "metric",
+    "value",
+)
+
 
 def _fmt(value: float | None) -> str:
     return "-" if value is None or math.isnan(value) else f"{value:.2f}"
@@ -120,7 +132,11 @@ def markdown(results: Results) -> str:
 
 
 def csv_rows(results: Results) -> list[dict[str, Any]]:
-    """Long-format rows ``method, kind, horizon, seconds, metric, value`` of every number."""
+    """Long-format rows of every number.
+
+    Columns :data:`CSV_FIELDS`: the protocol and the history / future frame counts of the run,
+    then ``method, kind, horizon, seconds, metric, value``.
+    """
     rows: list[dict[str, Any]] = []
     for name, report in results.methods.items():
         for m in report.horizons:
@@ -158,7 +174,8 @@ def csv_rows(results: Results) -> list[dict[str, Any]]:
                         "value": value,
                     }
                 )
-    return rows
+    setting = {"protocol": results.protocol, "history": results.history, "future": results.future}
+    return [{**row, **setting} for row in rows]
 
 
 def write_results(results: Results, out_dir: str | Path) -> tuple[Path, Path]:
@@ -169,9 +186,7 @@ def write_results(results: Results, out_dir: str | Path) -> tuple[Path, Path]:
     json_path.write_text(json.dumps(_jsonable(results.to_dict()), indent=2) + "\n")
     csv_path = out / "results.csv"
     with csv_path.open("w", newline="") as handle:
-        writer = csv.DictWriter(
-            handle, fieldnames=["method", "kind", "horizon", "seconds", "metric", "value"]
-        )
+        writer = csv.DictWriter(handle, fieldnames=list(CSV_FIELDS))
         writer.writeheader()
         writer.writerows(csv_rows(results))
     return json_path, csv_path

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from fsfnet.errors import InputError
@@ -100,7 +101,7 @@ def knobs_from(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fsfnet.data.synth.writer import generate
+    from fsfnet.data.synth.writer import generate, split_sizes
 
     if args.scenes < 1 or args.frames < 1:
         raise InputError(f"--scenes and --frames must be >= 1, got {args.scenes}, {args.frames}")
@@ -114,6 +115,15 @@ def run(args: argparse.Namespace) -> int:
         **knobs_from(args),
     )
     print(f"wrote {args.scenes} scenes x {args.frames} frames to {out}")
+    sizes = dict(zip(("train", "val"), split_sizes(args.scenes, args.split_val), strict=True))
+    for split, size in sizes.items():
+        if size == 0:
+            print(
+                f"fsfnet synth: warning: split {split!r} has no scenes "
+                f"(--scenes {args.scenes}, --split-val {args.split_val}); "
+                "reading it will fail",
+                file=sys.stderr,
+            )
     if args.stats:
         print_stats(out, tuple(args.grid))
     return 0
@@ -124,12 +134,18 @@ def print_stats(root: object, grid: tuple[int, int, int]) -> None:
     from pathlib import Path
 
     from fsfnet.data.occ3d import find_info_file, load_labels, read_scenes
-    from fsfnet.data.synth.stats import copy_last_scores, label_counts, tv_distance
+    from fsfnet.data.synth.stats import (
+        COPY_PASTE_PROTOCOL,
+        copy_last_scores,
+        label_counts,
+        tv_distance,
+    )
 
     root = Path(str(root))
     for split in ("train", "val"):
         scenes = read_scenes(find_info_file(root, split), root / "gts")
         if not scenes:
+            print(f"{split}: no scenes")
             continue
         frames = [
             [load_labels(f.path, grid, ("semantics",))["semantics"] for f in s.frames]
@@ -137,10 +153,16 @@ def print_stats(root: object, grid: tuple[int, int, int]) -> None:
         ]  # type: ignore[arg-type]
         counts = label_counts(f for scene in frames for f in scene)
         pairs = [(scene[t], scene[t + 1]) for scene in frames for t in range(len(scene) - 1)]
-        iou, miou = copy_last_scores(pairs) if pairs else (float("nan"), float("nan"))
         free = counts[-1] / max(counts.sum(), 1)
+        if pairs:
+            iou, miou = copy_last_scores(pairs)
+            copy_paste = (
+                f"Copy-Paste Next-1 IoU {iou:.1f} mIoU {miou:.1f} "
+                f"({COPY_PASTE_PROTOCOL} protocol, all voxels)"
+            )
+        else:
+            copy_paste = "Copy-Paste Next-1 n/a (one frame per scene)"
         print(
             f"{split}: {len(scenes)} scenes, free {100 * free:.1f} %, "
-            f"class TV distance to Occ3D {tv_distance(counts):.3f}, "
-            f"Copy-Paste Next-1 IoU {iou:.1f} mIoU {miou:.1f} (numpy, all voxels)"
+            f"class TV distance to Occ3D {tv_distance(counts):.3f}, {copy_paste}"
         )

@@ -57,26 +57,26 @@ def tv_distance(counts: np.ndarray) -> float:
     return float(0.5 * np.abs(occupied / occupied.sum() - real_distribution()).sum())
 
 
+# The metric protocol of the Copy-Paste yardstick (fsfnet.metrics): all voxels count and a
+# class absent from the targets scores 1, so the mIoU is defined on every split.
+COPY_PASTE_PROTOCOL = "occworld"
+
+
 def copy_last_scores(pairs: Iterable[tuple[np.ndarray, np.ndarray]]) -> tuple[float, float]:
     """(IoU, mIoU) in percent of predicting ``target`` with ``last`` over all pairs.
 
-    Counts are summed over the pairs; mIoU averages the classes present in the targets.
+    Scored with :class:`fsfnet.metrics.OccupancyMetrics` under :data:`COPY_PASTE_PROTOCOL`;
+    counts are summed over the pairs. NaN for both when there is no pair.
     """
-    tp = np.zeros(NUM_SEMANTIC + 1, np.int64)  # last slot: binary occupancy
-    pred = np.zeros_like(tp)
-    true = np.zeros_like(tp)
+    from fsfnet.metrics import OccupancyMetrics
+
+    metrics = OccupancyMetrics(horizons=1, protocol=COPY_PASTE_PROTOCOL)
     for last, target in pairs:
-        last, target = np.asarray(last).reshape(-1), np.asarray(target).reshape(-1)
-        same = last == target
-        tp[:NUM_SEMANTIC] += np.bincount(target[same], minlength=FREE + 1)[:NUM_SEMANTIC]
-        pred[:NUM_SEMANTIC] += np.bincount(last, minlength=FREE + 1)[:NUM_SEMANTIC]
-        true[:NUM_SEMANTIC] += np.bincount(target, minlength=FREE + 1)[:NUM_SEMANTIC]
-        occ_last, occ_target = last != FREE, target != FREE
-        tp[-1] += int(np.count_nonzero(occ_last & occ_target))
-        pred[-1] += int(np.count_nonzero(occ_last))
-        true[-1] += int(np.count_nonzero(occ_target))
-    union = true + pred - tp
-    iou = 100.0 * tp[-1] / max(union[-1], 1)
-    present = true[:NUM_SEMANTIC] > 0
-    miou = 100.0 * float(np.mean(tp[:NUM_SEMANTIC][present] / union[:NUM_SEMANTIC][present]))
-    return float(iou), miou
+        # (1, 1, V, 1, 1): one sample, one horizon, every voxel a column of its own
+        metrics.update(
+            np.asarray(last).reshape(1, 1, -1, 1, 1), np.asarray(target).reshape(1, 1, -1, 1, 1)
+        )
+    if metrics.samples == 0:
+        return float("nan"), float("nan")
+    scores = metrics.compute().horizons[0]
+    return float(scores.iou), float(scores.miou)

@@ -77,6 +77,15 @@ def write_scene(gts: Path, scene: str, data: SceneData, infos: list[dict[str, An
         save_npz(folder / "labels.npz", arrays)
 
 
+def split_sizes(scenes: int, split_val: int | None = None) -> tuple[int, int]:
+    """(train, val) scene counts of :func:`generate`; ``split_val`` None: a fifth, >= 1."""
+    if split_val is None:
+        split_val = max(1, scenes // 5) if scenes >= 2 else 0
+    if not 0 <= split_val <= scenes:
+        raise InputError(f"split_val must be in [0, scenes={scenes}], got {split_val}")
+    return scenes - split_val, split_val
+
+
 def generate(
     out: str | Path,
     scenes: int = 4,
@@ -97,10 +106,7 @@ def generate(
     """
     if scenes < 1 or frames < 1:
         raise InputError(f"scenes and frames must be >= 1, got {scenes}, {frames}")
-    if split_val is None:
-        split_val = max(1, scenes // 5) if scenes >= 2 else 0
-    if not 0 <= split_val <= scenes:
-        raise InputError(f"split_val must be in [0, scenes={scenes}], got {split_val}")
+    split_val = split_sizes(scenes, split_val)[1]
     unknown = set(knobs) - set(SynthConfig.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown synth knob(s) {sorted(unknown)}")
