@@ -33,6 +33,7 @@ from fsfnet.config import FSFNetConfig
 from fsfnet.models.fsfnet import FSFNet
 
 PARTS = ("tokenizer", "predictor", "fusion", "planning")
+DEFAULT_THREADS = torch.get_num_threads()
 
 
 def demo_table(args: argparse.Namespace) -> None:
@@ -119,8 +120,10 @@ def inference_latency(model: FSFNet, repeats: int) -> None:
         print(f"| {name} | {seconds:.3f} | {seconds / full:.2f} |")
 
 
-def training_throughput(args: argparse.Namespace) -> None:
-    """Samples/s of each stage at the tiny preset, beside the loader's own rate."""
+def training_throughput(args: argparse.Namespace, threads: int) -> None:
+    """Samples/s of each stage at the tiny preset with ``threads`` CPU threads, beside the
+    loader's own rate."""
+    torch.set_num_threads(threads)
     from fsfnet.data.loader import collate
     from fsfnet.data.occ3d import OccWindows
     from fsfnet.data.synth import generate
@@ -170,7 +173,10 @@ def main() -> None:
     model = parameter_counts()
     inference_latency(model, args.repeats)
     del model
-    training_throughput(args)
+    # one thread against torch's default (one per core), in the same process: on a shared
+    # machine the second thread can cost far more in waiting than it computes
+    for threads in sorted({1, DEFAULT_THREADS}):
+        training_throughput(args, threads)
 
 
 if __name__ == "__main__":

@@ -53,14 +53,24 @@ def test_shapes_and_loss_terms() -> None:
 
 
 def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
-    # The U-Net's head starts at zero, so the logits are skip_scale * F_p with w = 0.5.
+    # The U-Net's head starts at zero, so the logits are skip_scale * F_p with
+    # w = sigmoid(gate_init) everywhere.
     fusion = QualityFusion(FusionConfig.tiny())
     bev, probs, _ = _inputs(b=1, f=1, seed=1)
     out, _ = fusion(bev, probs)
     vq = probs.argmax(dim=2)
-    expected = 0.5 * F.one_hot(bev, C) + 0.5 * F.one_hot(vq, C)  # (B, F, X, Y, Z, C)
+    w = torch.sigmoid(torch.tensor(fusion.cfg.gate_init))
+    expected = (1 - w) * F.one_hot(bev, C) + w * F.one_hot(vq, C)  # (B, F, X, Y, Z, C)
     expected = fusion.cfg.skip_scale * expected.permute(0, 1, 5, 2, 3, 4)
     assert torch.allclose(out.logits, expected)
+
+
+def test_untrained_fusion_forecasts_the_bev_flow_labels() -> None:
+    # The gate starts towards the BEV flow: before training, FSF-Net is BEV-Flow exactly.
+    fusion = QualityFusion(FusionConfig.tiny())
+    bev, probs, _ = _inputs(b=2, f=3, seed=4)
+    assert bool((bev != probs.argmax(dim=2)).float().mean() > 0.5)  # they mostly disagree
+    assert torch.equal(fusion(bev, probs)[0].logits.argmax(dim=2), bev)
 
 
 def test_every_parameter_gets_a_gradient() -> None:
@@ -141,7 +151,7 @@ def test_coarse_fusion_matches_a_per_voxel_loop() -> None:
             for cls in range(C):
                 gate = pair[lb, lv, cls] + conf[cls, 0] * p[0, f, lv, i, j, k]
                 gate += conf[cls, 1] * p[0, f, lb, i, j, k] + height[cls, k] + frame_bias[f, cls]
-                w = 1 / (1 + np.exp(-gate))
+                w = 1 / (1 + np.exp(-(gate + fusion.cfg.gate_init)))
                 value = (1 - w) * (cls == lb) + w * (cls == lv)
                 expected[0, f, cls, i, j, k] = 2.5 * alpha[cls] * value
     np.testing.assert_allclose(logits, expected, rtol=1e-5, atol=1e-5)

@@ -88,7 +88,8 @@ def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
         val = [r for r in log if r["stage"] == stage and r["split"] == "val"]
         assert [r["step"] for r in train] == [1, 2]
         assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train)
-        assert [r["step"] for r in val] == [1, 2]  # every epoch
+        # every epoch; the fusion also validates its starting point (the BEV-flow forecast)
+        assert [r["step"] for r in val] == ([0, 1, 2] if stage == "fusion" else [1, 2])
         assert all(0 <= r["miou"] <= 100 and 0 <= r["iou"] <= 100 for r in val)
         payload = load_checkpoint(trained / stage / "last.pt")
         assert (payload["stage"], payload["step"], payload["epoch"]) == (stage, 2, 2)
@@ -103,7 +104,7 @@ def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
 def test_each_stage_starts_from_the_previous_one(trained: Path) -> None:
     tokenizer = load_checkpoint(trained / "tokenizer" / "best.pt")["model"]
     predictor = load_checkpoint(trained / "predictor" / "best.pt")["model"]
-    fusion = load_checkpoint(trained / "fusion" / "best.pt")["model"]
+    fusion = load_checkpoint(trained / "fusion" / "last.pt")["model"]  # best may be step 0
     torch.manual_seed(_config().train.seed)  # the initialisation run_stages starts from
     fresh = FSFNet(_config()).state_dict()
     assert not _same(_part(tokenizer, "tokenizer"), _part(fresh, "tokenizer"))  # trained
@@ -113,6 +114,32 @@ def test_each_stage_starts_from_the_previous_one(trained: Path) -> None:
     assert _same(_part(fusion, "predictor"), _part(predictor, "predictor"))
     assert not _same(_part(fusion, "fusion"), _part(predictor, "fusion"))
     assert not _same(_part(fusion, "planning"), _part(predictor, "planning"))
+
+
+def test_fusion_starts_at_the_bev_flow_and_keeps_the_best(trained: Path) -> None:
+    # The untrained fusion is validated first: it scores what BEV flow scores, and best.pt
+    # is the checkpoint with the highest validation mIoU among it and the trained ones.
+    stage = trained / "fusion"
+    start = load_checkpoint(stage / "epoch-000.pt")
+    assert start["step"] == 0
+    assert start["metrics"]["miou"] == pytest.approx(start["metrics"]["bevflow_miou"])
+    scores = [load_checkpoint(path)["metrics"]["miou"] for path in sorted(stage.glob("epoch-*"))]
+    assert len(scores) >= 2
+    assert load_checkpoint(stage / "best.pt")["metrics"]["miou"] == max(scores)
+
+
+def test_fusion_tables_learn_at_their_own_rate() -> None:
+    from fsfnet.train.stages import FusionStage
+
+    model = FSFNet(_config())
+    stage = FusionStage(model, torch.device("cpu"))
+    tables, rest = stage.param_groups(1e-3)
+    scale = _config().train.fusion_table_lr_scale
+    assert scale > 1 and tables["lr"] == pytest.approx(1e-3 * scale) and rest["lr"] == 1e-3
+    assert any(p is model.fusion.gate_pair for p in tables["params"])
+    grouped = [id(p) for p in tables["params"] + rest["params"]]
+    trained = [id(p) for p in stage.module.parameters() if p.requires_grad]
+    assert sorted(grouped) == sorted(trained)  # every trained parameter, once
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(
@@ -214,7 +241,8 @@ def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset
         inputs = stage.inputs(batch)
         with torch.no_grad():
             expected = model.vq_forecast(batch["history"].long())
-        assert torch.equal(inputs["vq_probs"], expected)
+        # the stage's softmax runs over contiguous class rows: equal up to summation order
+        torch.testing.assert_close(inputs["vq_probs"], expected, rtol=1e-6, atol=1e-7)
         bev = bevflow.forecast(batch["history"].numpy(), steps=4)
         np.testing.assert_array_equal(inputs["bev_labels"].numpy(), bev)
         assert torch.equal(inputs["target"], batch["future"].long())

@@ -22,8 +22,10 @@ if TYPE_CHECKING:
 
 METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
 # Share of the training budget per stage (the rest of --minutes goes to data and evaluation).
-STAGE_SHARES = {"tokenizer": 0.35, "predictor": 0.25, "fusion": 0.40}
-TRAIN_SHARE = 0.78
+# The tokenizer gets the largest share (VQ-Mamba is only as good as its codes); the fusion
+# starts at the BEV-flow forecast and needs its ~100 steps to learn where to correct it.
+STAGE_SHARES = {"tokenizer": 0.45, "predictor": 0.20, "fusion": 0.35}
+TRAIN_SHARE = 0.9  # data (~10 s) and the evaluation (~15 s) take the rest
 # A 64 x 64 crop of the 200 x 200 Occ3D grid: small enough to train the three stages on two
 # CPU cores in minutes (the models work on any grid divisible by 4).
 DEMO_GRID = (64, 64, 16)
@@ -47,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("X", "Y", "Z"),
         help="voxel grid, 0.4 m voxels (default 64 64 16: 25.6 m around the ego)",
     )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="CPU threads of torch (default 1: on a busy 2-core machine one thread trained "
+        "10-15x more steps in the same time than two, which wait for each other)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pictures", type=int, default=2, help="samples to draw")
     parser.add_argument(
@@ -65,9 +74,12 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.minutes > 0:
         raise InputError(f"--minutes must be > 0, got {args.minutes}")
-    for name in ("train_scenes", "val_scenes", "frames"):
+    for name in ("train_scenes", "val_scenes", "frames", "threads"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    import torch
+
+    torch.set_num_threads(args.threads)
     started = time.perf_counter()
     budget = args.minutes * 60.0
     out: Path = args.out
@@ -80,8 +92,9 @@ def run(args: argparse.Namespace) -> int:
     trained = _train(cfg, data, out / "train", args.device, budget - _elapsed(started), budget)
     checkpoint = trained["fusion"].best
     print(f"training done ({time.perf_counter() - started:.0f} s); model: {checkpoint}")
-
     assert checkpoint is not None
+    print(validation_summary(checkpoint))
+
     results = _evaluate(cfg, data, out, checkpoint, args)
     print(
         f"\n4D occupancy forecasting on {results.samples} held-out synthetic windows "
@@ -89,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         "absent classes count 100)"
     )
     print(compact_table(results))
+    print(ordering_verdict(results))
     print(f"\ndemo finished in {time.perf_counter() - started:.0f} s; everything is in {out}/:")
     print("  results.json, results.csv, results.md   every score (per class, BEV, planning)")
     print("  pictures/                                BEV and 3D pictures of forecasts")
@@ -112,8 +126,9 @@ def _config(args: argparse.Namespace) -> FSFNetConfig:
     overrides = [f"data.grid={list(args.grid)}"]
     # the budget decides when each stage stops; the epochs only bound it from above
     overrides += [f"train.{stage}_epochs=1000" for stage in STAGE_SHARES]
-    # validation while training is a progress check here; the evaluation comes after
-    overrides += ["train.val_batches=2", f"train.seed={args.seed}"]
+    # validation while training is a progress check and picks the kept checkpoint (every 20
+    # steps: the time-limited fusion is shorter than an epoch); the evaluation comes after
+    overrides += ["train.val_batches=3", "train.fusion_val_steps=20", f"train.seed={args.seed}"]
     return FSFNetConfig.preset("tiny").override(overrides + list(args.overrides))
 
 
@@ -147,7 +162,7 @@ def _train(
     from fsfnet.train.distributed import init_distributed
     from fsfnet.train.stages import StageRun, run_stages
 
-    train_s = max(1.0, min(left_s - 0.2 * budget_s, TRAIN_SHARE * budget_s))
+    train_s = max(1.0, min(left_s - 0.08 * budget_s, TRAIN_SHARE * budget_s))
     limits = {stage: share * train_s for stage, share in STAGE_SHARES.items()}
     ctx = init_distributed(device)
     print(
@@ -208,3 +223,49 @@ def compact_table(results: Results) -> str:
         mious = [f"{h.miou:.2f}" for h in report.horizons]
         lines.append("| " + " | ".join([display_name(name), *ious, *mious]) + " |")
     return "\n".join(lines)
+
+
+def validation_summary(checkpoint: Path) -> str:
+    """What the kept fusion checkpoint scored on the validation batches while training, and
+    whether it beat its inputs there (said plainly when it did not)."""
+    from fsfnet.train.checkpoint import load_checkpoint
+
+    payload = load_checkpoint(checkpoint)
+    metrics, step = payload["metrics"], payload["step"]
+    if not {"miou", "bevflow_miou", "vq_miou"} <= metrics.keys():
+        return "validation: no fusion metrics in the checkpoint"
+    fused, bev, vq = metrics["miou"], metrics["bevflow_miou"], metrics["vq_miou"]
+    line = (
+        f"validation (mean over horizons) of the kept fusion checkpoint (step {step}): "
+        f"FSF-Net mIoU {fused:.2f}, BEV-Flow {bev:.2f}, VQ-Mamba {vq:.2f}"
+    )
+    if step == 0 or fused <= bev:
+        line += (
+            "\nnote: the trained fusion did not beat BEV flow on validation within the budget; "
+            "the kept FSF-Net is the untrained fusion, which forecasts what BEV flow does"
+            if step == 0
+            else "\nnote: the kept fusion is not better than BEV flow on validation"
+        )
+    return line
+
+
+def ordering_verdict(results: Results) -> str:
+    """One line: is FSF-Net above both coarse forecasts in mIoU at every horizon?"""
+    methods = results.methods
+    if not {"fsfnet", "bevflow", "vq-mamba"} <= methods.keys():
+        return ""
+    margins = [
+        f.miou - max(b.miou, v.miou)
+        for f, b, v in zip(
+            methods["fsfnet"].horizons,
+            methods["bevflow"].horizons,
+            methods["vq-mamba"].horizons,
+            strict=True,
+        )
+    ]
+    met = all(m > 0 for m in margins)
+    shown = ", ".join(f"{m:+.2f}" for m in margins)
+    return (
+        f"FSF-Net mIoU minus the better of BEV-Flow and VQ-Mamba, Next-1..{len(margins)}: "
+        f"{shown} ({'above both at every horizon' if met else 'NOT above both at every horizon'})"
+    )

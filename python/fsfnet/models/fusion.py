@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from fsfnet.errors import InputError
 from fsfnet.labels import NUM_LABELS
-from fsfnet.losses import cross_entropy, lovasz_softmax
+from fsfnet.losses import lovasz_softmax
 
 
 @dataclass
@@ -50,7 +50,10 @@ class FusionConfig:
     # U-Net widths per level; level 0 is full resolution, then four stride-2 downsamplings
     channels: tuple[int, ...] = (32, 64, 128, 256, 256)
     horizons: int = 8  # most future frames supported (per-horizon gate bias and embedding)
-    gate_init: float = 0.0  # initial gate logit: 0 gives w = 0.5 (no preference)
+    # Initial gate logit, added to the learned ones: -2 gives w = 0.12, so the untrained
+    # fusion is the BEV-flow forecast exactly (its label keeps 0.88 of the vote wherever the two
+    # disagree) and VQ-Mamba has to earn its weight; 0 gives w = 0.5 (no preference).
+    gate_init: float = -2.0
     skip_scale: float = 4.0  # initial scale of the coarse fusion used as logits
     lovasz_weight: float = 1.0  # lambda of Eq. 12 (OccWorld weighs Lovasz 1 : CE 1)
     lovasz_voxels: int | None = None  # Lovasz on this many random voxels (None: all; sorting
@@ -62,7 +65,9 @@ class FusionConfig:
 
     @classmethod
     def tiny(cls) -> FusionConfig:
-        return cls(voxel_dim=4, channels=(16, 24, 32, 48, 64), lovasz_voxels=100_000)
+        # skip_scale 1: the BEV label leads by under one logit at the start, so the ~100
+        # steps of a CPU run can move the U-Net's corrections past it (at 4 they could not)
+        return cls(voxel_dim=4, channels=(16, 24, 32, 48, 64), skip_scale=1.0, lovasz_voxels=32_768)
 
 
 @dataclass
@@ -185,22 +190,60 @@ class QualityFusion(nn.Module):
         ``bev``, ``vq``: labels (N, X, Y, Z); ``probs``: VQ probabilities (N, C, X, Y, Z);
         ``horizon``: future-frame index (N,). Only these two classes of ``w`` enter Eq. 8.
         """
-        p_vq = probs.gather(1, vq[:, None])[:, 0]
-        p_bev = probs.gather(1, bev[:, None])[:, 0]
-        height = torch.arange(bev.shape[-1], device=bev.device)
-        frame = horizon[:, None, None, None]
+        probs_last = probs.movedim(1, -1)
+        p_vq = probs_last.gather(-1, vq[..., None])[..., 0]
+        p_bev = probs_last.gather(-1, bev[..., None])[..., 0]
+        return self._gate(self._voxel_rows(bev, vq, horizon), p_vq, p_bev)
 
-        def at(k: Tensor) -> Tensor:
-            logit = (
-                self.gate_pair[bev, vq, k]
-                + self.gate_confidence[k, 0] * p_vq
-                + self.gate_confidence[k, 1] * p_bev
-                + self.gate_height[k, height]
-                + self.gate_horizon[frame, k]
-            )
-            return torch.sigmoid(logit + self.cfg.gate_init)
+    def _voxel_rows(self, bev: Tensor, vq: Tensor, horizon: Tensor) -> Tensor:
+        """Every parameter a voxel reads that depends only on its (horizon, height, BEV label,
+        VQ label), fetched in one table lookup: (N, X, Y, Z, 6 + 3 D) rows of
 
-        return at(bev), at(vq)
+        ``[gate logit at bev, at vq (pair + height + horizon terms), the confidence weights
+        of (p_vq, p_bev) in the bev gate, in the vq gate, embed_bev(bev) + embed_vq(vq),
+        embed_fused[bev], embed_fused[vq]]``.
+
+        One gather of 6 + 3 D floats per voxel (and one scatter in the backward) replaces a
+        dozen gathers of one to four floats, which cost most of the fusion's time per voxel.
+        """
+        c, d, z = NUM_LABELS, self.cfg.voxel_dim, bev.shape[-1]
+        frames = int(horizon.max()) + 1
+        label = torch.arange(c, device=bev.device)
+        b_idx, v_idx = label[:, None], label[None, :]  # the (BEV, VQ) pair as (C, C) grids
+        height = self.gate_height.t()[None, :, :]  # (1, Z, C)
+        frame = self.gate_horizon[:frames, None, :]  # (F, 1, C)
+        at_bev = self.gate_pair[b_idx, v_idx, b_idx] + (height + frame)[..., :, None]
+        at_vq = self.gate_pair[b_idx, v_idx, v_idx] + (height + frame)[..., None, :]
+        per_pair = torch.cat(
+            [
+                self.gate_confidence[:, None, :].expand(c, c, 2),
+                self.gate_confidence[None, :, :].expand(c, c, 2),
+                self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :],
+                self.embed_fused[:, None, :].expand(c, c, d),
+                self.embed_fused[None, :, :].expand(c, c, d),
+            ],
+            dim=-1,
+        )  # (C_bev, C_vq, 4 + 3 D)
+        table = torch.cat(
+            [at_bev[..., None], at_vq[..., None], per_pair.expand(frames, z, c, c, -1)], dim=-1
+        )  # (F, Z, C_bev, C_vq, 6 + 3 D)
+        slot = horizon[:, None, None, None] * z + torch.arange(z, device=bev.device)
+        index = (slot * c + bev) * c + vq  # (N, X, Y, Z)
+        return F.embedding(index, table.reshape(-1, table.shape[-1]))
+
+    def _split_rows(self, rows: Tensor) -> tuple[Tensor, ...]:
+        """:meth:`_voxel_rows` cut into its fields (one ``split``: its backward is one
+        concatenation, where nine slices would each write a zero-filled copy of ``rows``)."""
+        d = self.cfg.voxel_dim
+        return rows.split([1, 1, 1, 1, 1, 1, d, d, d], dim=-1)
+
+    def _gate(self, rows: Tensor, p_vq: Tensor, p_bev: Tensor) -> tuple[Tensor, Tensor]:
+        """The two gates from a voxel's table rows and VQ-Mamba's probability of either label."""
+        at_bev, at_vq, bev_c0, bev_c1, vq_c0, vq_c1 = self._split_rows(rows)[:6]
+        p_vq, p_bev = p_vq[..., None], p_bev[..., None]
+        w_bev = (at_bev + bev_c0 * p_vq + bev_c1 * p_bev)[..., 0]
+        w_vq = (at_vq + vq_c0 * p_vq + vq_c1 * p_bev)[..., 0]
+        return torch.sigmoid(w_bev + self.cfg.gate_init), torch.sigmoid(w_vq + self.cfg.gate_init)
 
     def class_weights(self, vq: Tensor) -> Tensor:
         """Weights alpha (N, C) of Eq. 9 from the VQ-Mamba labels (N, X, Y, Z)."""
@@ -224,41 +267,48 @@ class QualityFusion(nn.Module):
             raise InputError("mask needs a target and must have the target's shape")
         b, f, c, x, y, z = vq_probs.shape
         n = b * f
-        probs = vq_probs.reshape(n, c, x, y, z).float()
+        # Everything per voxel and class runs channels-last (N, X, Y, Z, C): arg-max, gathers
+        # and the loss then read contiguous rows of 18 (free when vq_probs is a channels-last
+        # view, as the tokenizer's decoder gives it).
+        probs = vq_probs.movedim(2, -1).reshape(n, x, y, z, c).float()
         bev = bev_labels.reshape(n, x, y, z).long()
-        vq = probs.argmax(dim=1)  # (N, X, Y, Z)
+        vq = probs.argmax(dim=-1)  # (N, X, Y, Z)
         horizon = torch.arange(f, device=probs.device).repeat(b)  # (N,)
 
         # F_p^T = alpha * ((1 - w) onehot(bev) + w onehot(vq)) (Eq. 8, 10), kept as its values
         # at the two labels; where they agree the two values add up at the same class.
-        w_bev, w_vq = self.gate(bev, vq, probs, horizon)
+        rows = self._voxel_rows(bev, vq, horizon)  # (N, X, Y, Z, 6 + 3 D)
+        p_vq = probs.gather(-1, vq[..., None])[..., 0]
+        p_bev = probs.gather(-1, bev[..., None])[..., 0]
+        w_bev, w_vq = self._gate(rows, p_vq, p_bev)
         alpha = self.class_weights(vq)  # (N, C)
         fused_bev = alpha.gather(1, bev.reshape(n, -1)).view_as(bev) * (1 - w_bev)
         fused_vq = alpha.gather(1, vq.reshape(n, -1)).view_as(vq) * w_vq
 
-        voxel = (
-            self.embed_fused[bev] * fused_bev[..., None]
-            + self.embed_fused[vq] * fused_vq[..., None]
-            + self.embed_bev(bev)
-            + self.embed_vq(vq)
-            + torch.einsum("dc,ncxyz->nxyzd", self.embed_probs.weight, probs)
-            + self.embed_probs.bias
-        )  # (N, X, Y, Z, D)
+        pair_embed, embed_at_bev, embed_at_vq = self._split_rows(rows)[6:]
+        voxel = self.embed_probs(probs).add_(pair_embed)  # + embed_bev(bev) + embed_vq(vq)
+        voxel = voxel.addcmul_(embed_at_bev, fused_bev[..., None])
+        voxel = voxel.addcmul_(embed_at_vq, fused_vq[..., None])  # (N, X, Y, Z, D)
         folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)  # (N, Z * D, X, Y)
         features = self.unet(folded, self.horizon_embed(horizon))  # (N, D0, X, Y)
-        residual = self.head(features).reshape(n, z, c, x, y).permute(0, 2, 3, 4, 1)
-        logits = residual.scatter_add(1, bev[:, None], (self.skip_scale * fused_bev)[:, None])
-        logits = logits.scatter_add(1, vq[:, None], (self.skip_scale * fused_vq)[:, None])
+        # The 1x1 head as a matmul on channels-last features: its (Z * C) outputs land as
+        # contiguous (Z, C) rows per column, i.e. channels-last logits without a transpose.
+        head = F.linear(
+            features.permute(0, 2, 3, 1), self.head.weight.flatten(1), self.head.bias
+        )  # (N, X, Y, Z * C)
+        logits = head.reshape(n, x, y, z, c)
+        logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
+        logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
 
         output = FusionOutput(
-            logits=logits.reshape(b, f, c, x, y, z),
+            logits=logits.reshape(b, f, x, y, z, c).permute(0, 1, 5, 2, 3, 4),  # a view
             features=features.reshape(b, f, -1, x, y),
         )
         if target is None:
             return output, {}
         target = target.reshape(n, x, y, z)
         mask = None if mask is None else mask.reshape(n, x, y, z)
-        return output, fusion_loss(logits, target, self.cfg, mask)
+        return output, fusion_loss(logits.permute(0, 4, 1, 2, 3), target, self.cfg, mask)
 
     def _check(self, bev: Tensor, probs: Tensor, target: Tensor | None) -> None:
         if probs.ndim != 6 or probs.shape[2] != NUM_LABELS:
@@ -286,10 +336,19 @@ def fusion_loss(
 ) -> dict[str, Tensor]:
     """Eq. 12 on logits (N, C, ...) and labels (N, ...): ``ce + cfg.lovasz_weight * lovasz``.
 
-    ``mask`` (bool, like ``target``, True = counted) limits both terms to some voxels.
+    ``mask`` (bool, like ``target``, True = counted) limits both terms to some voxels. The
+    Lovasz term draws ``cfg.lovasz_voxels`` voxels before its softmax (all when None).
+    Channels-last logits (a permuted view, as :class:`QualityFusion` gives) cost no copy.
     """
     target = target.long()
-    ce = cross_entropy(logits, target, mask=mask)
-    probs = torch.softmax(logits, dim=1)
-    lovasz = lovasz_softmax(probs, target, mask=mask, max_voxels=cfg.lovasz_voxels)
+    rows = logits.movedim(1, -1).reshape(-1, logits.shape[1])  # (M, C)
+    labels = target.reshape(-1)
+    if mask is not None:
+        keep = mask.reshape(-1).bool()
+        rows, labels = rows[keep], labels[keep]
+    if labels.numel() == 0:
+        zero = logits.sum() * 0.0
+        return {"loss": zero, "ce": zero.detach(), "lovasz": zero.detach()}
+    ce = F.cross_entropy(rows, labels)
+    lovasz = lovasz_softmax(rows, labels, max_voxels=cfg.lovasz_voxels, from_logits=True)
     return {"loss": ce + cfg.lovasz_weight * lovasz, "ce": ce.detach(), "lovasz": lovasz.detach()}

@@ -36,6 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/fsfnet"), help="output folder")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/<stage>/last.pt")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="CPU threads of torch (0: torch's default, one per core; on a shared machine 1 "
+        "is often several times faster)",
+    )
 
 
 def load_config(preset: str, config_file: Path | None, overrides: list[str]) -> FSFNetConfig:
@@ -55,6 +62,12 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.data.is_dir():
         raise InputError(f"--data must be a dataset folder, {args.data} is not a folder")
+    if args.threads < 0:
+        raise InputError(f"--threads must be >= 0, got {args.threads}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     cfg = load_config(args.preset, args.config, args.overrides)
     stages = STAGES if args.stage == "all" else (args.stage,)
     ctx = init_distributed(args.device)

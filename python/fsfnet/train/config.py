@@ -42,6 +42,13 @@ class TrainConfig:
     # so the trajectory cannot trade occupancy quality for itself (the head still reads them).
     planning_detach: bool = True
     val_every: int = 1  # validate (and keep a checkpoint) every N epochs
+    # The fusion stage also validates every N optimizer steps inside an epoch, updating
+    # best.pt only (0: off): the demo's time-limited fusion is shorter than an epoch.
+    fusion_val_steps: int = 0
+    # The fusion's gate, class-weight and skip-scale tables (a few thousand values read per
+    # voxel) learn at this multiple of fusion_lr: a gate logit must travel several units to
+    # switch sources, which Adam's ~lr-sized steps would take thousands of steps to do.
+    fusion_table_lr_scale: float = 1.0
     val_batches: int = 0  # validation batches per run; 0 = the whole split
     log_every: int = 10  # optimizer steps between lines of the metrics log
     seed: int = 0
@@ -60,7 +67,8 @@ class TrainConfig:
             # small models on few samples tolerate (and need) a larger step
             tokenizer_lr=2e-3,
             predictor_lr=2e-3,
-            fusion_lr=2e-3,
+            fusion_lr=3e-3,
+            fusion_table_lr_scale=10.0,
             warmup_steps=20,
             workers=0,  # loading a small grid is cheaper than a worker process on 2 cores
             val_batches=8,
@@ -91,6 +99,8 @@ class TrainConfig:
             "grad_clip",
             "weight_decay",
             "planning_weight",
+            "fusion_val_steps",
+            "fusion_table_lr_scale",
         ):
             if getattr(self, name) < 0:
                 raise InputError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")

@@ -236,6 +236,7 @@ class FusionStage:
     """Stage 3: Quality Fusion of the BEV-flow and VQ-Mamba forecasts, and the planning head."""
 
     name = "fusion"
+    validate_at_start = True  # the untrained fusion is the BEV-flow forecast: the bar to beat
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
         self.device = device
@@ -247,6 +248,26 @@ class FusionStage:
         )
         self._bev: dict[WindowKey, np.ndarray] = {}
         self._codes: dict[WindowKey, torch.Tensor] = {}
+        self.table_lr_scale = train.fusion_table_lr_scale
+        self.val_steps = train.fusion_val_steps
+
+    def param_groups(self, lr: float) -> list[dict[str, Any]]:
+        """The fusion's per-voxel tables at ``fusion_table_lr_scale * lr``, the rest at ``lr``."""
+        fusion = self.module.fusion
+        tables = [
+            fusion.gate_pair,
+            fusion.gate_confidence,
+            fusion.gate_height,
+            fusion.gate_horizon,
+            fusion.rank_log_weight,
+            fusion.skip_scale,
+        ]
+        fast = {id(p) for p in tables}
+        rest = [p for p in self.module.parameters() if p.requires_grad and id(p) not in fast]
+        return [
+            {"params": [p for p in tables if p.requires_grad], "lr": lr * self.table_lr_scale},
+            {"params": rest, "lr": lr},
+        ]
 
     def _bev_forecast(self, batch: dict[str, Any]) -> torch.Tensor:
         from fsfnet import bevflow
@@ -274,7 +295,9 @@ class FusionStage:
             for j, i in enumerate(missing):
                 self._codes[keys[i]] = codes[j]
         codes = torch.stack([self._codes[k] for k in keys]).to(self.device).long()
-        return torch.softmax(self.tokenizer.decode(codes).float(), dim=2)
+        logits = self.tokenizer.decode(codes).float().movedim(2, -1)  # (B, F, X, Y, Z, 18)
+        # softmax over contiguous rows; returned as the (B, F, 18, X, Y, Z) view of them
+        return torch.softmax(logits, dim=-1).movedim(-1, 2)
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
         return {

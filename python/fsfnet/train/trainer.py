@@ -33,7 +33,9 @@ VALIDATION_SHARE = 0.15  # part of a time budget kept for validation and checkpo
 
 
 class Stage(Protocol):
-    """One training stage, as the trainer sees it."""
+    """One training stage, as the trainer sees it (an optional ``validate_at_start = True``
+    validates and checkpoints the starting point of a fresh run, so ``best.pt`` is never worse
+    on validation than where the stage started)."""
 
     name: str
     module: nn.Module  # the trained part; forward(**inputs) -> (output, {"loss": ...})
@@ -116,11 +118,13 @@ class Trainer:
         self.log = log
         self.epochs = train_cfg.epochs(stage.name)
         self.max_steps = train_cfg.steps(stage.name)
+        # validation inside an epoch too (updates best.pt only), where the stage asks for it
+        self.val_steps = int(getattr(stage, "val_steps", 0))
         self.module = ctx.wrap(stage.module)
-        params = [p for p in stage.module.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(
-            params, lr=train_cfg.lr(stage.name), weight_decay=train_cfg.weight_decay
-        )
+        lr = train_cfg.lr(stage.name)
+        groups = getattr(stage, "param_groups", None)  # a stage may give parts their own lr
+        params = groups(lr) if groups else [p for p in stage.module.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=train_cfg.weight_decay)
         self.plan = _Plan(1, train_cfg.warmup_steps, train_cfg.schedule, train_cfg.min_lr_ratio)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.plan.factor)
         use_amp = train_cfg.amp and ctx.device.type == "cuda"
@@ -177,6 +181,10 @@ class Trainer:
             disable=None if self.ctx.is_main else True,
             dynamic_ncols=True,
         )
+        if self.step == 0 and getattr(self.stage, "validate_at_start", False):
+            # the untrained state is a candidate for best.pt (the fusion starts at BEV flow:
+            # training must beat it on validation, or the stage hands on its starting point)
+            last = self._checkpoint(self._validate(val_loader))
         done_at: list[float] = []  # when each step of this run ended
         while not self._done():
             sampler = getattr(train_loader, "sampler", None)
@@ -195,6 +203,8 @@ class Trainer:
                 if time_limit_s is not None and len(done_at) > CALIBRATION_STEPS:
                     self._plan_for_time(done_at, time_limit_s, started, configured)
                     bar.total = self.plan.total
+                if self.val_steps and self.step % self.val_steps == 0 and not self._done():
+                    self._checkpoint(self._validate(val_loader), epoch_end=False)
                 if self._done() or self._out_of_time(time_limit_s, started):
                     break
             self.epoch += 1
@@ -302,7 +312,9 @@ class Trainer:
         self.ctx.barrier()
         return metrics
 
-    def _checkpoint(self, metrics: dict[str, float]) -> Path:
+    def _checkpoint(self, metrics: dict[str, float], epoch_end: bool = True) -> Path:
+        """Save ``epoch-NNN.pt`` and ``last.pt`` (at an epoch's end: what ``--resume`` continues
+        from) and ``best.pt`` when the validation score improved."""
         last = self.out_dir / "last.pt"
         if self.ctx.is_main:
             score = _score(metrics)
@@ -324,8 +336,9 @@ class Trainer:
                     "torch_rng": torch.get_rng_state(),
                 },
             }
-            save_checkpoint(self.out_dir / f"epoch-{self.epoch:03d}.pt", **state)
-            save_checkpoint(last, **state)
+            if epoch_end:
+                save_checkpoint(self.out_dir / f"epoch-{self.epoch:03d}.pt", **state)
+                save_checkpoint(last, **state)
             if improved or not (self.out_dir / "best.pt").exists():
                 save_checkpoint(self.out_dir / "best.pt", **state)
         self.ctx.barrier()
