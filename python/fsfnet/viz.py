@@ -58,7 +58,8 @@ def draw_bev(
     title: str = "",
 ) -> None:
     """One BEV panel on ``ax``; ``trajs`` maps a legend label to an ``(F, 2)`` trajectory."""
-    ax.imshow(bev_image(volume), extent=_extent(volume.shape, voxel_size), interpolation="nearest")
+    extent = _extent(volume.shape, voxel_size)
+    ax.imshow(bev_image(volume), extent=extent, interpolation="nearest")
     ax.add_patch(
         Rectangle(
             (-EGO_WIDTH_M / 2, -EGO_LENGTH_M / 2 + 0.5),
@@ -84,6 +85,9 @@ def draw_bev(
             path_effects=outline,
         )
         ax.plot(points[1:, 1], points[1:, 0], "o", color=color, ms=2.5, mec="black", mew=0.6)
+    # trajectories leaving the grid must not resize the panel
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
     ax.set_title(title, fontsize=9)
     ax.set_xticks([])
     ax.set_yticks([])
