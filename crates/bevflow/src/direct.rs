@@ -34,6 +34,7 @@ impl Default for DirectParams {
 }
 
 /// One template cell: normalised position, value and steepest-descent row.
+#[derive(Clone)]
 struct Cell {
     x: f32,
     y: f32,
@@ -65,18 +66,50 @@ pub fn refine_direct(
         return *h;
     }
     let mut hn = n * h * n_inv;
+    // coarse to fine: most steps on every fourth cell, the last ones on all of them
+    let coarse: Vec<Cell> = cells.iter().step_by(4).cloned().collect();
+    let stages = [(&coarse, COARSE_TOLERANCE), (&cells, FINE_TOLERANCE)];
+    for (stage, tolerance) in stages {
+        if stage.len() < 64 {
+            continue;
+        }
+        if !gauss_newton(stage, target, &n_inv, &mut hn, params.iterations, tolerance) {
+            return *h;
+        }
+    }
+    let out = n_inv * hn * n;
+    out / out[(2, 2)]
+}
+
+/// Steps of normalised coordinates below which a stage has converged (0.1 and 0.02 cell
+/// on a 200-cell grid).
+const COARSE_TOLERANCE: f64 = 1e-3;
+const FINE_TOLERANCE: f64 = 2e-4;
+
+/// At most `iterations` Gauss-Newton steps of `hn` (normalised template -> normalised
+/// target) on `cells`; false when the system is singular, too few cells fall inside the
+/// target or the estimate diverges.
+fn gauss_newton(
+    cells: &[Cell],
+    target: &Image,
+    n_inv: &Matrix3<f64>,
+    hn: &mut Matrix3<f64>,
+    iterations: usize,
+    tolerance: f64,
+) -> bool {
+    let (rows, cols) = (target.rows, target.cols);
     // the Hessian of all cells at weight 1; each iteration takes off what the cells with a
     // smaller weight (Huber) or outside the target miss, usually a small part
     let mut full = Mat8::zeros();
-    for cell in &cells {
+    for cell in cells {
         full.syger(1.0, &cell.sd, &cell.sd, 1.0);
     }
     let mut errors = vec![0.0f32; cells.len()];
     let mut valid = vec![false; cells.len()];
     let mut scratch = Vec::with_capacity(cells.len());
     let mut scale = 0.0;
-    for iteration in 0..params.iterations {
-        let to_pixels = n_inv * hn; // normalised template -> target pixels
+    for iteration in 0..iterations {
+        let to_pixels = n_inv * *hn; // normalised template -> target pixels
         let m = to_pixels.map(|x| x as f32);
         for ((cell, e), ok) in cells.iter().zip(&mut errors).zip(&mut valid) {
             let w = m[(2, 0)] * cell.x + m[(2, 1)] * cell.y + m[(2, 2)];
@@ -92,7 +125,7 @@ pub fn refine_direct(
         // the error scale settles within a few steps: estimated on the first three only
         if iteration < 3 {
             let Some(found) = robust_scale(&errors, &valid, &mut scratch) else {
-                return *h;
+                return false;
             };
             scale = found;
         }
@@ -113,7 +146,7 @@ pub fn refine_direct(
             grad.axpy(w * e, &cell.sd, 1.0);
         }
         let Some(step) = hess.cholesky().map(|c| c.solve(&grad)) else {
-            return *h;
+            return false;
         };
         let d = step.map(f64::from);
         let delta = Matrix3::new(
@@ -128,19 +161,18 @@ pub fn refine_direct(
             1.0,
         );
         let Some(delta_inv) = delta.try_inverse() else {
-            return *h;
+            return false;
         };
-        hn *= delta_inv;
-        hn /= hn[(2, 2)];
+        *hn *= delta_inv;
+        *hn /= hn[(2, 2)];
         if !hn.iter().all(|x| x.is_finite()) {
-            return *h;
+            return false;
         }
-        if d.norm() < 2e-4 {
+        if d.norm() < tolerance {
             break;
         }
     }
-    let out = n_inv * hn * n;
-    out / out[(2, 2)]
+    true
 }
 
 /// The textured cells of `template` (away from the border), evenly subsampled to at most

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use crate::error::{InputError, Result};
 use crate::estimate::{estimate_homography, EstimateParams};
 use crate::grid::{check_labels, Grid};
-use crate::heightmap::height_map_unchecked;
+use crate::heightmap::{height_map_checked, height_map_unchecked};
 use crate::homography::{check_finite, inverse_unscaled, Homography};
 use crate::warp::{warp_frame, warp_frame_append};
 
@@ -51,6 +51,10 @@ pub fn forecast(
 ) -> Result<Vec<u8>> {
     check_forecast_input(history, batch, frames, grid, params, ego)?;
     let steps = params.steps;
+    if batch == 1 && grid.z == 16 && ego.is_none() && params.motion == Motion::LastPair {
+        return forecast_last_pair(history, frames, grid, params);
+    }
+    check_labels("history", history)?;
     let seq_in = frames * grid.voxels();
     // the inverse homographies `H^-k` of every step of sequence `b`
     let inverses = |b: usize, seq: &[u8]| -> Result<Vec<Homography>> {
@@ -136,7 +140,40 @@ fn check_forecast_input(
             check_finite("ego_motion", h)?;
         }
     }
-    check_labels("history", history)
+    Ok(())
+}
+
+/// One sequence of 16 levels by the last pair, each voxel read from memory as few times as
+/// possible: the last two frames are checked while their height maps are made, just before
+/// the warps read the last one again.
+fn forecast_last_pair(
+    history: &[u8],
+    frames: usize,
+    grid: Grid,
+    params: &ForecastParams,
+) -> Result<Vec<u8>> {
+    let v = grid.voxels();
+    check_labels("history", &history[..(frames - 2) * v])?;
+    let maps = (
+        height_map_checked(&history[(frames - 2) * v..(frames - 1) * v], grid),
+        height_map_checked(&history[(frames - 1) * v..], grid),
+    );
+    let (Some(h0), Some(h1)) = maps else {
+        check_labels("history", history)?;
+        return Err(InputError::new("history", "expected labels 0..=17"));
+    };
+    let (h, _) = estimate_homography(&h0, &h1, grid.x, grid.y, &params.estimate)?;
+    let last = &history[(frames - 1) * v..];
+    let mut columns = Vec::with_capacity(params.steps * grid.cells());
+    for g in powers(&h, params.steps) {
+        warp_frame_append(
+            last,
+            grid,
+            &inverse_unscaled("ego_motion", &g)?,
+            &mut columns,
+        );
+    }
+    Ok(columns.into_flattened())
 }
 
 /// The per-step homography of one sequence `(T, X, Y, Z)` (labels already validated).

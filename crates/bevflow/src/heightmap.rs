@@ -67,6 +67,35 @@ pub fn height_map_unchecked(vol: &[u8], grid: Grid) -> Vec<u8> {
     vol.chunks_exact(grid.z).map(column_height).collect()
 }
 
+/// Height map of one frame checked on the way, in one pass over the voxels: `None` when a
+/// label exceeds [`FREE`] (`check_labels` then names it).
+pub fn height_map_checked(vol: &[u8], grid: Grid) -> Option<Vec<u8>> {
+    if grid.z != 16 {
+        return (vol.iter().all(|&l| l <= FREE)).then(|| height_map_unchecked(vol, grid));
+    }
+    const LOW7: u64 = u64::from_le_bytes([0x7f; 8]);
+    const HIGH: u64 = u64::from_le_bytes([0x80; 8]);
+    // the high bit of a byte of `(b & 0x7f) + (0x7f - FREE) | b` is set iff `b > FREE`
+    const BIAS: u64 = u64::from_le_bytes([0x7f - FREE; 8]);
+    let too_big = |word: u64| ((word & LOW7) + BIAS) | word;
+    let (columns, _) = vol.as_chunks::<16>();
+    let mut bad = 0u64;
+    let map = columns
+        .iter()
+        .map(|column| {
+            let (low, high) = column.split_at(8);
+            let word = |half: &[u8]| {
+                let mut bytes = [0u8; 8];
+                bytes.copy_from_slice(half);
+                u64::from_le_bytes(bytes)
+            };
+            bad |= too_big(word(low)) | too_big(word(high));
+            column_height16(column)
+        })
+        .collect();
+    (bad & HIGH == 0).then_some(map)
+}
+
 /// Height maps of a batch of frames `(N, X, Y, Z)` -> `(N, X, Y)`, frames in parallel.
 pub fn height_maps(vols: &[u8], grid: Grid) -> Result<Vec<u8>> {
     let frames = frame_count("vol", vols, grid)?;
@@ -116,6 +145,26 @@ mod tests {
         let vol = [0, f, f, f, 16, f];
         let grid = Grid::new("vol", 1, 1, 3).unwrap();
         assert_eq!(height_maps(&vol, grid).unwrap(), vec![1, 2]);
+    }
+
+    #[test]
+    fn checked_maps_agree_and_catch_every_bad_label() {
+        for z in [3usize, 16] {
+            let grid = Grid::new("vol", 2, 3, z).unwrap();
+            let mut vol: Vec<u8> = (0..grid.voxels()).map(|i| (i * 7 % 18) as u8).collect();
+            assert_eq!(
+                height_map_checked(&vol, grid),
+                Some(height_map_unchecked(&vol, grid))
+            );
+            for bad in [18u8, 0x7f, 0x80, 0xff] {
+                for i in [0, grid.voxels() / 2, grid.voxels() - 1] {
+                    let old = vol[i];
+                    vol[i] = bad;
+                    assert_eq!(height_map_checked(&vol, grid), None, "z {z} label {bad}");
+                    vol[i] = old;
+                }
+            }
+        }
     }
 
     #[test]
