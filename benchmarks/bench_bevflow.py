@@ -18,6 +18,7 @@ motion, in cells); then the engine's batch throughput on 1 and 2 threads.
 
     python benchmarks/bench_bevflow.py [--sequences 12] [--synth 4] [--repeats 5]
         [--no-instructions]
+    FSFNET_SIMD=baseline python benchmarks/bench_bevflow.py   # the SSE2 code paths only
 
 The drives are a box world made here and, when ``--synth`` > 0, scenes of the project's
 synthetic town (``fsfnet.data.synth``: hills, rough ground, noise, traffic).
@@ -303,7 +304,11 @@ def main() -> None:
     count = not args.no_instructions
     print(
         "Wall-clock times are medians on a machine possibly shared and loaded; the"
-        " instruction counts\n(valgrind cachegrind, one thread) are the repeatable measure.\n"
+        " instruction counts\n(valgrind cachegrind, one thread) are the repeatable measure."
+    )
+    print(
+        f"Engine vector instructions: {bevflow.SIMD} (cap them with FSFNET_SIMD=baseline|avx2;"
+        " valgrind runs\nhide AVX-512, so instruction counts are of avx2 at most).\n"
     )
     rng = np.random.default_rng(args.seed)
     drives = [drive(rng) for _ in range(args.sequences)]

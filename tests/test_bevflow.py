@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -348,6 +352,44 @@ def test_batch_equals_one_by_one_and_threads_do_not_change_it(
     np.testing.assert_array_equal(shared[0], separate[0])
     for seq, motions, out in zip(batch, per_sequence, separate, strict=True):
         np.testing.assert_array_equal(out[0], warp_reference(seq[-1], motions[0]))
+
+
+_BASELINE_RUN = """
+import sys
+import numpy as np
+from fsfnet import bevflow
+data = np.load(sys.argv[1])
+np.savez(
+    sys.argv[2],
+    simd=np.array(bevflow.SIMD),
+    forecast=bevflow.forecast(data["history"], steps=3),
+    batch=bevflow.forecast(data["batch"], steps=2, threads=2),
+    warp=bevflow.warp(data["history"][-1], data["h"]),
+    maps=bevflow.height_map(data["history"]),
+)
+"""
+
+
+def test_the_baseline_instruction_set_gives_the_same_results(
+    drives: list[tuple[np.ndarray, np.ndarray]], tmp_path: Path
+) -> None:
+    history = drives[0][0][:4]
+    batch = np.stack([frames[:4] for frames, _ in drives[:2]])
+    h = np.array([[0.99, -0.12, 4.3], [0.11, 1.01, -2.7], [2e-4, -1e-4, 1.0]])
+    np.savez(tmp_path / "input.npz", history=history, batch=batch, h=h)
+    env = {**os.environ, "FSFNET_SIMD": "baseline"}
+    subprocess.run(
+        [sys.executable, "-c", _BASELINE_RUN, str(tmp_path / "input.npz"), str(tmp_path / "out")],
+        env=env,
+        check=True,
+    )
+    baseline = np.load(tmp_path / "out.npz")
+    assert str(baseline["simd"]) in ("baseline", "native")
+    assert bevflow.SIMD in ("avx512", "avx2", "baseline", "native")
+    np.testing.assert_array_equal(baseline["forecast"], bevflow.forecast(history, steps=3))
+    np.testing.assert_array_equal(baseline["batch"], bevflow.forecast(batch, steps=2))
+    np.testing.assert_array_equal(baseline["warp"], bevflow.warp(history[-1], h))
+    np.testing.assert_array_equal(baseline["maps"], bevflow.height_map(history))
 
 
 def test_constant_velocity_survives_one_bad_pair(

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "FREE",
+    "SIMD",
     "estimate_homography",
     "find_homography",
     "flow",
@@ -21,6 +22,9 @@ __all__ = [
 
 FREE: int
 """Label of a free voxel (17)."""
+
+SIMD: str
+"""Vector instructions in use: ``"avx512"``, ``"avx2"``, ``"baseline"`` or ``"native"``."""
 
 def height_map(vol: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """``(..., X, Y)``: 1 + index of the highest non-free voxel of each column, 0 if empty."""

@@ -7,7 +7,10 @@ whose rows are axis 0), so results compare directly with ``cv2.findHomography`` 
 ``cv2.warpPerspective``.
 
 Every function releases the GIL while Rust runs; bad input raises
-:class:`fsfnet.errors.InputError` (a ``ValueError``) naming the argument.
+:class:`fsfnet.errors.InputError` (a ``ValueError``) naming the argument. The engine's loops
+run with the widest vector instructions of the CPU (:data:`SIMD`); the environment variable
+``FSFNET_SIMD=baseline|avx2|avx512``, read at import, caps them. Every level gives the same
+results.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from fsfnet.labels import VOXEL_SIZE
 
 __all__ = [
     "FREE",
+    "SIMD",
     "estimate_homography",
     "find_homography",
     "flow",
@@ -34,6 +38,9 @@ __all__ = [
 ]
 
 FREE: int = _bevflow.FREE
+SIMD: str = _bevflow.SIMD
+"""Vector instructions the engine uses: ``"avx512"``, ``"avx2"``, ``"baseline"`` (SSE2) on
+x86-64, ``"native"`` elsewhere."""
 
 Motion = Literal["last-pair", "constant-velocity"]
 Model = Literal["homography", "rigid"]

@@ -73,7 +73,11 @@ pub fn refine_direct(
         if stage.len() < 64 {
             continue;
         }
-        if !gauss_newton(stage, target, &n_inv, &mut hn, params.iterations, tolerance) {
+        let converged = crate::simd::vectorized(
+            #[inline(always)]
+            || gauss_newton(stage, target, &n_inv, &mut hn, params.iterations, tolerance),
+        );
+        if !converged {
             return *h;
         }
     }
@@ -89,6 +93,7 @@ const FINE_TOLERANCE: f64 = 2e-4;
 /// At most `iterations` Gauss-Newton steps of `hn` (normalised template -> normalised
 /// target) on `cells`; false when the system is singular, too few cells fall inside the
 /// target or the estimate diverges.
+#[inline(always)]
 fn gauss_newton(
     cells: &[Cell],
     target: &Image,

@@ -51,43 +51,53 @@ pub fn forecast(
 ) -> Result<Vec<u8>> {
     check_forecast_input(history, batch, frames, grid, params, ego)?;
     let steps = params.steps;
-    if batch == 1 && grid.z == 16 && ego.is_none() && params.motion == Motion::LastPair {
-        return forecast_last_pair(history, frames, grid, params);
-    }
-    check_labels("history", history)?;
-    let seq_in = frames * grid.voxels();
-    // the inverse homographies `H^-k` of every step of sequence `b`
+    // the inverse homographies `H^-k` of every step of sequence `b`, its labels checked
     let inverses = |b: usize, seq: &[u8]| -> Result<Vec<Homography>> {
         let per_step = match ego {
-            Some(all) => cumulative(&all[b * steps..(b + 1) * steps]),
-            None => powers(&estimate_motion(seq, frames, grid, params)?, steps),
+            Some(all) => {
+                check_labels("history", seq)?;
+                cumulative(&all[b * steps..(b + 1) * steps])
+            }
+            None if grid.z == 16 && params.motion == Motion::LastPair => {
+                powers(&checked_last_pair(seq, frames, grid, params)?, steps)
+            }
+            None => {
+                check_labels("history", seq)?;
+                powers(&estimate_motion(seq, frames, grid, params)?, steps)
+            }
         };
         per_step
             .iter()
             .map(|g| inverse_unscaled("ego_motion", g))
             .collect()
     };
+    let seq_in = frames * grid.voxels();
+    let last = (frames - 1) * grid.voxels()..seq_in;
     if batch == 1 && grid.z == 16 {
         // one sequence: the frames appended, the output never zero-filled
-        let last = &history[(frames - 1) * grid.voxels()..];
         let mut columns = Vec::with_capacity(steps * grid.cells());
         for inv in inverses(0, history)? {
-            warp_frame_append(last, grid, &inv, &mut columns);
+            warp_frame_append(&history[last.clone()], grid, &inv, &mut columns);
         }
         return Ok(columns.into_flattened());
     }
     let seq_out = steps * grid.voxels();
     let mut out = vec![0u8; batch * seq_out];
-    out.par_chunks_mut(seq_out)
-        .zip(history.par_chunks(seq_in))
-        .enumerate()
-        .try_for_each(|(b, (dst, seq))| {
-            let last = &seq[(frames - 1) * grid.voxels()..];
-            for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses(b, seq)?) {
-                warp_frame(last, grid, &inv, frame);
-            }
-            Ok(())
-        })?;
+    let one = |(b, (dst, seq)): (usize, (&mut [u8], &[u8]))| -> Result<()> {
+        for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses(b, seq)?) {
+            warp_frame(&seq[last.clone()], grid, &inv, frame);
+        }
+        Ok(())
+    };
+    if batch == 1 {
+        // on the calling thread: handing one sequence to the pool only adds a wake-up
+        one((0, (&mut out, history)))?;
+    } else {
+        out.par_chunks_mut(seq_out)
+            .zip(history.par_chunks(seq_in))
+            .enumerate()
+            .try_for_each(one)?;
+    }
     Ok(out)
 }
 
@@ -143,37 +153,26 @@ fn check_forecast_input(
     Ok(())
 }
 
-/// One sequence of 16 levels by the last pair, each voxel read from memory as few times as
-/// possible: the last two frames are checked while their height maps are made, just before
-/// the warps read the last one again.
-fn forecast_last_pair(
-    history: &[u8],
+/// The homography of the last pair of one sequence of 16 levels, each voxel read from memory
+/// as few times as possible: the last two frames are checked while their height maps are
+/// made (the older ones before), just before the warps read the last one again.
+fn checked_last_pair(
+    seq: &[u8],
     frames: usize,
     grid: Grid,
     params: &ForecastParams,
-) -> Result<Vec<u8>> {
+) -> Result<Homography> {
     let v = grid.voxels();
-    check_labels("history", &history[..(frames - 2) * v])?;
+    check_labels("history", &seq[..(frames - 2) * v])?;
     let maps = (
-        height_map_checked(&history[(frames - 2) * v..(frames - 1) * v], grid),
-        height_map_checked(&history[(frames - 1) * v..], grid),
+        height_map_checked(&seq[(frames - 2) * v..(frames - 1) * v], grid),
+        height_map_checked(&seq[(frames - 1) * v..frames * v], grid),
     );
     let (Some(h0), Some(h1)) = maps else {
-        check_labels("history", history)?;
+        check_labels("history", seq)?;
         return Err(InputError::new("history", "expected labels 0..=17"));
     };
-    let (h, _) = estimate_homography(&h0, &h1, grid.x, grid.y, &params.estimate)?;
-    let last = &history[(frames - 1) * v..];
-    let mut columns = Vec::with_capacity(params.steps * grid.cells());
-    for g in powers(&h, params.steps) {
-        warp_frame_append(
-            last,
-            grid,
-            &inverse_unscaled("ego_motion", &g)?,
-            &mut columns,
-        );
-    }
-    Ok(columns.into_flattened())
+    Ok(estimate_homography(&h0, &h1, grid.x, grid.y, &params.estimate)?.0)
 }
 
 /// The per-step homography of one sequence `(T, X, Y, Z)` (labels already validated).
@@ -319,6 +318,30 @@ mod tests {
             }
         }
         assert!(wrong == 0, "{wrong} voxels differ");
+    }
+
+    #[test]
+    fn sixteen_levels_and_every_instruction_set_forecast_alike() {
+        // the same scene padded with free voxels to 16 levels takes the single-sequence
+        // path of 16 levels (checked height maps, appended warps), vectorised
+        let g = grid();
+        let history: Vec<u8> = [0, 1, 2, 3].iter().flat_map(|&s| frame(s)).collect();
+        let pad = |vol: &[u8]| -> Vec<u8> {
+            vol.chunks_exact(g.z)
+                .flat_map(|c| c.iter().copied().chain([FREE; 12]))
+                .collect()
+        };
+        let g16 = Grid::new("history", g.x, g.y, 16).unwrap();
+        let params = ForecastParams {
+            steps: 3,
+            ..ForecastParams::default()
+        };
+        let expected = pad(&forecast(&history, 1, 4, g, &params, None).unwrap());
+        let padded = pad(&history);
+        let runs = crate::simd::tests::every_level(|| forecast(&padded, 1, 4, g16, &params, None));
+        for (level, out) in runs {
+            assert!(out.unwrap() == expected, "{level}");
+        }
     }
 
     #[test]

@@ -42,7 +42,10 @@ impl Grid {
 
 /// Fails unless every label is at most [`FREE`].
 pub fn check_labels(argument: &'static str, labels: &[u8]) -> Result<()> {
-    let max = labels.iter().copied().fold(0u8, u8::max);
+    let max = crate::simd::vectorized(
+        #[inline(always)]
+        || labels.iter().copied().fold(0u8, u8::max),
+    );
     if max > FREE {
         return Err(InputError::new(
             argument,

@@ -4,6 +4,7 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::grid::{check_labels, frame_count, Grid};
+use crate::simd::vectorized;
 use crate::FREE;
 
 /// Height of one column (`z` contiguous values): scans 16-byte blocks from the top, the
@@ -35,34 +36,23 @@ pub fn column_height(column: &[u8]) -> u8 {
     0
 }
 
-/// Height of a column of 16 levels, top half first: the highest byte differing from
-/// `FREE` names the top (most columns are ground or low, so the top half is usually free).
+/// Height of a column of 16 levels from the highest byte differing from `FREE`, without a
+/// branch: `leading_zeros` is 128 for an empty column, giving 0.
 #[inline(always)]
 fn column_height16(column: &[u8; 16]) -> u8 {
-    const FREE8: u64 = u64::from_le_bytes([FREE; 8]);
-    let (low, high) = column.split_at(8);
-    let word = |half: &[u8]| {
-        let mut bytes = [FREE; 8];
-        bytes.copy_from_slice(half);
-        u64::from_le_bytes(bytes) ^ FREE8
-    };
-    let high = word(high);
-    if high != 0 {
-        return (16 - high.leading_zeros() / 8) as u8;
-    }
-    let low = word(low);
-    if low != 0 {
-        (8 - low.leading_zeros() / 8) as u8
-    } else {
-        0
-    }
+    const ALL_FREE: u128 = u128::from_le_bytes([FREE; 16]);
+    let occupied = u128::from_le_bytes(*column) ^ ALL_FREE;
+    ((135 - occupied.leading_zeros()) / 8) as u8
 }
 
 /// Height map `(X, Y)` of one frame whose labels are already validated.
 pub fn height_map_unchecked(vol: &[u8], grid: Grid) -> Vec<u8> {
     if grid.z == 16 {
         let (columns, _) = vol.as_chunks::<16>();
-        return columns.iter().map(column_height16).collect();
+        return vectorized(
+            #[inline(always)]
+            || columns.iter().map(column_height16).collect(),
+        );
     }
     vol.chunks_exact(grid.z).map(column_height).collect()
 }
@@ -73,27 +63,23 @@ pub fn height_map_checked(vol: &[u8], grid: Grid) -> Option<Vec<u8>> {
     if grid.z != 16 {
         return (vol.iter().all(|&l| l <= FREE)).then(|| height_map_unchecked(vol, grid));
     }
-    const LOW7: u64 = u64::from_le_bytes([0x7f; 8]);
-    const HIGH: u64 = u64::from_le_bytes([0x80; 8]);
-    // the high bit of a byte of `(b & 0x7f) + (0x7f - FREE) | b` is set iff `b > FREE`
-    const BIAS: u64 = u64::from_le_bytes([0x7f - FREE; 8]);
-    let too_big = |word: u64| ((word & LOW7) + BIAS) | word;
     let (columns, _) = vol.as_chunks::<16>();
-    let mut bad = 0u64;
-    let map = columns
-        .iter()
-        .map(|column| {
-            let (low, high) = column.split_at(8);
-            let word = |half: &[u8]| {
-                let mut bytes = [0u8; 8];
-                bytes.copy_from_slice(half);
-                u64::from_le_bytes(bytes)
-            };
-            bad |= too_big(word(low)) | too_big(word(high));
-            column_height16(column)
-        })
-        .collect();
-    (bad & HIGH == 0).then_some(map)
+    let mut map = vec![0u8; columns.len()];
+    let largest = vectorized(
+        #[inline(always)]
+        || {
+            // the largest label of each level, a local kept in one vector register
+            let mut largest = [0u8; 16];
+            for (height, column) in map.iter_mut().zip(columns) {
+                for (top, &label) in largest.iter_mut().zip(column) {
+                    *top = (*top).max(label);
+                }
+                *height = column_height16(column);
+            }
+            largest
+        },
+    );
+    largest.iter().all(|&l| l <= FREE).then_some(map)
 }
 
 /// Height maps of a batch of frames `(N, X, Y, Z)` -> `(N, X, Y)`, frames in parallel.
@@ -152,15 +138,25 @@ mod tests {
         for z in [3usize, 16] {
             let grid = Grid::new("vol", 2, 3, z).unwrap();
             let mut vol: Vec<u8> = (0..grid.voxels()).map(|i| (i * 7 % 18) as u8).collect();
-            assert_eq!(
-                height_map_checked(&vol, grid),
-                Some(height_map_unchecked(&vol, grid))
-            );
+            for (level, (checked, unchecked)) in crate::simd::tests::every_level(|| {
+                (
+                    height_map_checked(&vol, grid),
+                    height_map_unchecked(&vol, grid),
+                )
+            }) {
+                let plain: Vec<u8> = vol.chunks_exact(z).map(column_height).collect();
+                assert_eq!(checked.as_ref(), Some(&plain), "{level}");
+                assert_eq!(unchecked, plain, "{level}");
+            }
             for bad in [18u8, 0x7f, 0x80, 0xff] {
                 for i in [0, grid.voxels() / 2, grid.voxels() - 1] {
                     let old = vol[i];
                     vol[i] = bad;
-                    assert_eq!(height_map_checked(&vol, grid), None, "z {z} label {bad}");
+                    for (level, map) in
+                        crate::simd::tests::every_level(|| height_map_checked(&vol, grid))
+                    {
+                        assert_eq!(map, None, "z {z} label {bad} {level}");
+                    }
                     vol[i] = old;
                 }
             }

@@ -104,7 +104,7 @@ impl Image {
 
     /// Bilinear sample at `(v, u)` inside the image (`0 <= v <= rows - 1`, same for `u`):
     /// no clamping, and truncation for the floor.
-    #[inline]
+    #[inline(always)]
     pub fn sample_inside(&self, v: f32, u: f32) -> f32 {
         let (v0, u0) = (v as usize, u as usize);
         let (v1, u1) = ((v0 + 1).min(self.rows - 1), (u0 + 1).min(self.cols - 1));

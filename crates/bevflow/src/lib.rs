@@ -18,6 +18,7 @@ pub mod image;
 pub mod matching;
 pub mod ransac;
 pub mod refine;
+pub mod simd;
 pub mod warp;
 
 #[cfg(feature = "python")]

@@ -360,6 +360,12 @@ fn forecast<'py>(
         Some(obj) => Some(ego_homographies(obj, batch, steps)?),
     };
     let data = &input.data;
+    // one sequence never runs in parallel: a pool would only move it to another core,
+    // whose caches do not hold the input
+    let threads = match threads {
+        Some(n) if n >= 1 && batch == 1 => None,
+        other => other,
+    };
     let out = detached(py, threads, || {
         forecast_core(data, batch, frames, grid, &params, ego.as_deref())
     })?;
@@ -401,6 +407,7 @@ fn ego_homographies<'py>(
 #[pymodule]
 fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("FREE", crate::FREE)?;
+    m.add("SIMD", crate::simd::level())?;
     m.add_function(wrap_pyfunction!(height_map, m)?)?;
     m.add_function(wrap_pyfunction!(warp_volume, m)?)?;
     m.add_function(wrap_pyfunction!(flow, m)?)?;

@@ -5,6 +5,7 @@ use rayon::prelude::*;
 use crate::error::Result;
 use crate::grid::{frame_count, Grid};
 use crate::homography::{apply, inverse_unscaled, Homography};
+use crate::simd::vectorized;
 use crate::FREE;
 
 /// Warps one validated frame: output column `p` takes the source column nearest to
@@ -85,12 +86,17 @@ fn warp_columns<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &
     // f64 column numbers: u64 -> f64 conversions are slow on x86-64
     let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
     let mut sources = vec![0u32; grid.y];
-    for (v, row) in dst.chunks_exact_mut(grid.y).enumerate() {
-        row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
-        for (column, &s) in row.iter_mut().zip(&sources) {
-            *column = *src.get(s as usize).unwrap_or(&[FREE; Z]);
-        }
-    }
+    vectorized(
+        #[inline(always)]
+        || {
+            for (v, row) in dst.chunks_exact_mut(grid.y).enumerate() {
+                row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
+                for (column, &s) in row.iter_mut().zip(&sources) {
+                    *column = *src.get(s as usize).unwrap_or(&[FREE; Z]);
+                }
+            }
+        },
+    );
 }
 
 /// Appends the warp of one validated frame of 16 levels to `out` (the columns written once,
@@ -100,14 +106,19 @@ pub fn warp_frame_append(vol: &[u8], grid: Grid, inv: &Homography, out: &mut Vec
     let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
     let mut sources = vec![0u32; grid.y];
     out.reserve(grid.cells());
-    for v in 0..grid.x {
-        row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
-        out.extend(
-            sources
-                .iter()
-                .map(|&s| *src.get(s as usize).unwrap_or(&[FREE; 16])),
-        );
-    }
+    vectorized(
+        #[inline(always)]
+        || {
+            for v in 0..grid.x {
+                row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
+                out.extend(
+                    sources
+                        .iter()
+                        .map(|&s| *src.get(s as usize).unwrap_or(&[FREE; 16])),
+                );
+            }
+        },
+    );
 }
 
 /// Any number of levels.
@@ -228,8 +239,6 @@ mod tests {
             Homography::new(1.01, -0.05, -4.2, 0.04, 0.98, 6.7, 2e-3, -1e-3, 1.0),
         ] {
             let inv = h.try_inverse().unwrap();
-            let mut fast = vec![0u8; vol.len()];
-            warp_columns::<16>(&vol, grid, &inv, &mut fast);
             let (z, mut slow) = (grid.z, vec![0u8; vol.len()]);
             for (i, column) in slow.chunks_exact_mut(z).enumerate() {
                 let start = row_start(&inv, i / grid.y);
@@ -238,10 +247,18 @@ mod tests {
                     None => column.fill(FREE),
                 }
             }
-            assert_eq!(fast, slow);
-            let mut appended = Vec::new();
-            warp_frame_append(&vol, grid, &inv, &mut appended);
-            assert_eq!(appended.into_flattened(), fast);
+            // every instruction set the CPU has, each against the scalar formula
+            let warps = crate::simd::tests::every_level(|| {
+                let mut fast = vec![0u8; vol.len()];
+                warp_columns::<16>(&vol, grid, &inv, &mut fast);
+                let mut appended = Vec::new();
+                warp_frame_append(&vol, grid, &inv, &mut appended);
+                (fast, appended.into_flattened())
+            });
+            for (level, (fast, appended)) in warps {
+                assert!(fast == slow, "{level}");
+                assert!(appended == slow, "{level}");
+            }
         }
     }
 
