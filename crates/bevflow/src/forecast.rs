@@ -9,7 +9,7 @@ use crate::estimate::{estimate_homography, EstimateParams};
 use crate::grid::{check_labels, Grid};
 use crate::heightmap::{height_map_checked, height_map_unchecked};
 use crate::homography::{check_finite, inverse_unscaled, Homography};
-use crate::warp::{warp_frame, warp_frame_append};
+use crate::warp::warp_frame;
 
 /// Where the motion of the forecast comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,7 +50,31 @@ pub fn forecast(
     ego: Option<&[Homography]>,
 ) -> Result<Vec<u8>> {
     check_forecast_input(history, batch, frames, grid, params, ego)?;
+    let mut out = vec![0u8; batch * params.steps * grid.voxels()];
+    forecast_into(history, batch, frames, grid, params, ego, &mut out)?;
+    Ok(out)
+}
+
+/// [`forecast`] into `out` (`B * steps * X * Y * Z` voxels, any contents: every voxel is
+/// written), so that a caller can hand memory that was never zero-filled.
+pub fn forecast_into(
+    history: &[u8],
+    batch: usize,
+    frames: usize,
+    grid: Grid,
+    params: &ForecastParams,
+    ego: Option<&[Homography]>,
+    out: &mut [u8],
+) -> Result<()> {
+    check_forecast_input(history, batch, frames, grid, params, ego)?;
     let steps = params.steps;
+    let seq_out = steps * grid.voxels();
+    if out.len() != batch * seq_out {
+        return Err(InputError::new(
+            "out",
+            "expected (B, steps, X, Y, Z) voxels",
+        ));
+    }
     // the inverse homographies `H^-k` of every step of sequence `b`, its labels checked
     let inverses = |b: usize, seq: &[u8]| -> Result<Vec<Homography>> {
         let per_step = match ego {
@@ -72,40 +96,30 @@ pub fn forecast(
             .collect()
     };
     let seq_in = frames * grid.voxels();
-    let last = (frames - 1) * grid.voxels()..seq_in;
-    if batch == 1 && grid.z == 16 {
-        // one sequence: the frames appended, the output never zero-filled
-        let mut columns = Vec::with_capacity(steps * grid.cells());
-        for inv in inverses(0, history)? {
-            warp_frame_append(&history[last.clone()], grid, &inv, &mut columns);
-        }
-        return Ok(columns.into_flattened());
-    }
-    let seq_out = steps * grid.voxels();
-    let mut out = vec![0u8; batch * seq_out];
     let one = |(b, (dst, seq)): (usize, (&mut [u8], &[u8]))| -> Result<()> {
+        let last = &seq[(frames - 1) * grid.voxels()..];
         for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses(b, seq)?) {
-            warp_frame(&seq[last.clone()], grid, &inv, frame);
+            warp_frame(last, grid, &inv, frame);
         }
         Ok(())
     };
     if batch == 1 {
         // on the calling thread: handing one sequence to the pool only adds a wake-up
-        one((0, (&mut out, history)))?;
+        one((0, (out, history)))
     } else {
         out.par_chunks_mut(seq_out)
             .zip(history.par_chunks(seq_in))
             .enumerate()
-            .try_for_each(one)?;
+            .try_for_each(one)
     }
-    Ok(out)
 }
 
 /// The longest forecast accepted: 1000 steps is 500 s at 2 Hz, far past any use, and it keeps
 /// the output size from overflowing or exhausting memory.
 pub const MAX_STEPS: usize = 1000;
 
-fn check_forecast_input(
+/// Fails unless the arguments of [`forecast`] are consistent (checks no label).
+pub fn check_forecast_input(
     history: &[u8],
     batch: usize,
     frames: usize,

@@ -13,7 +13,7 @@ use numpy::{
 use pyo3::prelude::*;
 
 use crate::estimate::{estimate_homography as estimate_core, EstimateParams};
-use crate::forecast::{forecast as forecast_core, ForecastParams, Motion};
+use crate::forecast::{check_forecast_input, forecast_into, ForecastParams, Motion};
 use crate::homography::Homography;
 use crate::ransac::{find_homography as ransac_core, RansacParams};
 use crate::Grid;
@@ -360,18 +360,39 @@ fn forecast<'py>(
         Some(obj) => Some(ego_homographies(obj, batch, steps)?),
     };
     let data = &input.data;
+    check_forecast_input(data, batch, frames, grid, &params, ego.as_deref())?;
     // one sequence never runs in parallel: a pool would only move it to another core,
     // whose caches do not hold the input
     let threads = match threads {
         Some(n) if n >= 1 && batch == 1 => None,
         other => other,
     };
-    let out = detached(py, threads, || {
-        forecast_core(data, batch, frames, grid, &params, ego.as_deref())
-    })?;
     let mut shape = input.shape.clone();
     shape[ndim - 4] = steps;
-    to_py(py, shape, out)
+    let out = empty_u8(py, &shape)?;
+    {
+        let mut writable = out.try_readwrite().map_err(|e| {
+            pyo3::exceptions::PyRuntimeError::new_err(format!("output not writable: {e}"))
+        })?;
+        let slice = writable.as_slice_mut().map_err(|e| {
+            pyo3::exceptions::PyRuntimeError::new_err(format!("output not contiguous: {e}"))
+        })?;
+        detached(py, threads, || {
+            forecast_into(data, batch, frames, grid, &params, ego.as_deref(), slice)
+        })?;
+    }
+    Ok(out)
+}
+
+/// `numpy.empty(shape, uint8)`: memory the engine overwrites whole, so never zero-filled
+/// (a zero fill of a batch's output cost as much as its warps).
+fn empty_u8<'py>(py: Python<'py>, shape: &[usize]) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
+    let shape = pyo3::types::PyTuple::new(py, shape)?;
+    let array = py
+        .import("numpy")?
+        .getattr("empty")?
+        .call1((shape, "uint8"))?;
+    Ok(array.cast_into::<PyArrayDyn<u8>>()?)
 }
 
 /// `B * steps` homographies from `(steps, 3, 3)` (shared by the batch) or `(B, steps, 3, 3)`.

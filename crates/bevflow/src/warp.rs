@@ -99,28 +99,6 @@ fn warp_columns<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &
     );
 }
 
-/// Appends the warp of one validated frame of 16 levels to `out` (the columns written once,
-/// with no zero fill before).
-pub fn warp_frame_append(vol: &[u8], grid: Grid, inv: &Homography, out: &mut Vec<[u8; 16]>) {
-    let (src, _) = vol.as_chunks::<16>();
-    let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
-    let mut sources = vec![0u32; grid.y];
-    out.reserve(grid.cells());
-    vectorized(
-        #[inline(always)]
-        || {
-            for v in 0..grid.x {
-                row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
-                out.extend(
-                    sources
-                        .iter()
-                        .map(|&s| *src.get(s as usize).unwrap_or(&[FREE; 16])),
-                );
-            }
-        },
-    );
-}
-
 /// Any number of levels.
 fn warp_any(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
     let z = grid.z;
@@ -251,13 +229,10 @@ mod tests {
             let warps = crate::simd::tests::every_level(|| {
                 let mut fast = vec![0u8; vol.len()];
                 warp_columns::<16>(&vol, grid, &inv, &mut fast);
-                let mut appended = Vec::new();
-                warp_frame_append(&vol, grid, &inv, &mut appended);
-                (fast, appended.into_flattened())
+                fast
             });
-            for (level, (fast, appended)) in warps {
+            for (level, fast) in warps {
                 assert!(fast == slow, "{level}");
-                assert!(appended == slow, "{level}");
             }
         }
     }
