@@ -26,6 +26,10 @@ pub struct ForecastParams {
     pub steps: usize,
     pub motion: Motion,
     pub estimate: EstimateParams,
+    /// Spread a batch over the current rayon pool; `false`: one sequence after the other on
+    /// the calling thread (what one thread means, without handing the work to a pool thread
+    /// whose caches are cold). A single sequence always runs on the calling thread.
+    pub parallel: bool,
 }
 
 impl Default for ForecastParams {
@@ -34,6 +38,7 @@ impl Default for ForecastParams {
             steps: 4,
             motion: Motion::LastPair,
             estimate: EstimateParams::default(),
+            parallel: true,
         }
     }
 }
@@ -103,9 +108,11 @@ pub fn forecast_into(
         }
         Ok(())
     };
-    if batch == 1 {
-        // on the calling thread: handing one sequence to the pool only adds a wake-up
-        one((0, (out, history)))
+    if batch == 1 || !params.parallel {
+        out.chunks_mut(seq_out)
+            .zip(history.chunks(seq_in))
+            .enumerate()
+            .try_for_each(one)
     } else {
         out.par_chunks_mut(seq_out)
             .zip(history.par_chunks(seq_in))

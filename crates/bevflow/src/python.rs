@@ -354,6 +354,9 @@ fn forecast<'py>(
         steps,
         motion,
         estimate,
+        // one thread: the calling one (a one-thread pool would only move the work to a core
+        // whose caches do not hold the input)
+        parallel: threads != Some(1),
     };
     let ego = match ego_motion {
         None => None,
@@ -361,10 +364,9 @@ fn forecast<'py>(
     };
     let data = &input.data;
     check_forecast_input(data, batch, frames, grid, &params, ego.as_deref())?;
-    // one sequence never runs in parallel: a pool would only move it to another core,
-    // whose caches do not hold the input
     let threads = match threads {
-        Some(n) if n >= 1 && batch == 1 => None,
+        Some(1) => None,
+        Some(n) if n > 1 && batch == 1 => None, // one sequence runs on the calling thread
         other => other,
     };
     let mut shape = input.shape.clone();
