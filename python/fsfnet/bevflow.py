@@ -256,7 +256,8 @@ def forecast(
         voxel_size: metres per cell, to turn 4x4 ego motions into homographies.
         ransac_threshold: inlier threshold of the estimate, in cells.
         seed: RANSAC seed (the result is deterministic for a seed).
-        threads: rayon threads for the batch (None: all cores, or ``RAYON_NUM_THREADS``).
+        threads: rayon threads for the batch (None: all cores, or ``RAYON_NUM_THREADS``); 1
+            runs it on the calling thread, as it always runs a single sequence.
         model: the estimated motion model, see :func:`estimate_homography`.
 
     Returns:
