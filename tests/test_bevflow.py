@@ -392,6 +392,17 @@ def test_the_baseline_instruction_set_gives_the_same_results(
     np.testing.assert_array_equal(baseline["maps"], bevflow.height_map(history))
 
 
+def test_an_unknown_simd_cap_is_named_and_ignored() -> None:
+    code = "from fsfnet import bevflow; print(bevflow.SIMD)"
+    env = {**os.environ, "FSFNET_SIMD": "sse9"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert "FSFNET_SIMD='sse9'" in done.stderr
+    if "FSFNET_SIMD" not in os.environ:  # this process is not capped either
+        assert done.stdout.strip() == bevflow.SIMD
+
+
 def test_constant_velocity_survives_one_bad_pair(
     drives: list[tuple[np.ndarray, np.ndarray]],
 ) -> None:

@@ -15,6 +15,8 @@ results.
 
 from __future__ import annotations
 
+import os
+import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -41,6 +43,14 @@ FREE: int = _bevflow.FREE
 SIMD: str = _bevflow.SIMD
 """Vector instructions the engine uses: ``"avx512"``, ``"avx2"``, ``"baseline"`` (SSE2) on
 x86-64, ``"native"`` elsewhere."""
+
+_cap = os.environ.get("FSFNET_SIMD")
+if _cap is not None and _cap.strip().lower() not in ("baseline", "avx2", "avx512"):
+    warnings.warn(
+        f"FSFNET_SIMD={_cap!r} is none of baseline, avx2, avx512 and is ignored: "
+        f"the engine uses {SIMD}",
+        stacklevel=2,
+    )
 
 Motion = Literal["last-pair", "constant-velocity"]
 Model = Literal["homography", "rigid"]

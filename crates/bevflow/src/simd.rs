@@ -84,12 +84,10 @@ pub(crate) mod tests {
 
     /// `f()` run once with every instruction set this CPU has, as `(name, result)`.
     pub(crate) fn every_level<R>(f: impl Fn() -> R) -> Vec<(&'static str, R)> {
-        let mut levels = vec![pulp::Arch::new()];
         #[cfg(target_arch = "x86_64")]
-        {
-            levels = vec![super::capped(Some("baseline")), super::capped(Some("avx2"))];
-            levels.push(super::capped(None));
-        }
+        let levels = [Some("baseline"), Some("avx2"), None].map(super::capped);
+        #[cfg(not(target_arch = "x86_64"))]
+        let levels = [pulp::Arch::new()];
         levels
             .into_iter()
             .map(|arch| {
