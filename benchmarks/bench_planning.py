@@ -1,11 +1,12 @@
-"""Planning on the synthetic validation split: FSF-Net's planning head against the
+"""Planning on the demo's held-out test scenes: FSF-Net's planning head against the
 constant-velocity baseline (L2 and collision rate, paper Table 6 protocol).
 
     python benchmarks/bench_planning.py                      # trains with `fsfnet demo` first
     python benchmarks/bench_planning.py --checkpoint CKPT --data DIR
 
 Without ``--checkpoint`` it runs ``fsfnet demo --out DEMO`` (about 10 minutes on 2 cores)
-unless DEMO already holds a trained model, then scores every validation window.
+unless DEMO already holds a trained model, then scores every window of the ``test`` split
+(``val`` where the dataset has no test split, as Occ3D-nuScenes).
 """
 
 from __future__ import annotations
@@ -20,11 +21,12 @@ def main() -> None:
     parser.add_argument("--demo", type=Path, default=Path("fsfnet-demo"))
     parser.add_argument("--checkpoint", type=Path, help="a trained FSF-Net checkpoint")
     parser.add_argument("--data", type=Path, help="dataset of the checkpoint (default: demo's)")
+    parser.add_argument("--split", help="split to score (default: test if written, else val)")
     parser.add_argument("--axis-aligned-box", action="store_true", help="the references' box")
     args = parser.parse_args()
 
     from fsfnet.cli import main as cli
-    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.data.occ3d import OccWindows, info_file_name
     from fsfnet.evaluate import report
     from fsfnet.evaluate.methods import build_method
     from fsfnet.evaluate.runner import evaluate
@@ -37,7 +39,8 @@ def main() -> None:
         if cli(["demo", "--out", str(args.demo)]) != 0:
             raise SystemExit("the demo failed")
     cfg = FSFNet.load(checkpoint, "cpu").cfg
-    windows = OccWindows(data, "val", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
+    split = args.split or ("test" if (data / info_file_name("test")).is_file() else "val")
+    windows = OccWindows(data, split, cfg.data.history, cfg.data.future, grid=cfg.data.grid)
     started = time.perf_counter()
     results = evaluate(
         windows,
@@ -46,7 +49,7 @@ def main() -> None:
         batch_size=2,
     )
     print(
-        f"\n{results.samples} synthetic validation windows, grid {cfg.data.grid}, "
+        f"\n{results.samples} windows of split {split!r}, grid {cfg.data.grid}, "
         f"{time.perf_counter() - started:.0f} s\n"
     )
     print(report.planning_table(results))

@@ -20,7 +20,8 @@ def test_demo_writes_table_results_and_pictures(
 ) -> None:
     out = tmp_path / "demo"
     args = ["demo", "--out", str(out), "--minutes", "0.15", "--grid", "32", "32", "16"]
-    args += ["--train-scenes", "1", "--val-scenes", "1", "--frames", "9", "--pictures", "1"]
+    args += ["--train-scenes", "1", "--val-scenes", "1", "--test-scenes", "1", "--frames", "9"]
+    args += ["--pictures", "1"]
     assert main(args) == 0
     printed = capsys.readouterr().out
     for name in ("Copy-Paste", "BEV-Flow", "VQ-Mamba", "FSF-Net", "Next-4 mIoU"):

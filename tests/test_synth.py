@@ -18,6 +18,7 @@ from fsfnet.data.synth.ego import EGO_LENGTH, EGO_WIDTH, V_MAX, drive, ego_poses
 from fsfnet.data.synth.sensors import Sensors
 from fsfnet.data.synth.stats import copy_last_scores, label_counts, real_distribution, tv_distance
 from fsfnet.data.synth.town import make_town, render_town
+from fsfnet.data.synth.writer import split_sizes
 from fsfnet.errors import InputError
 from fsfnet.geometry import homography_from_motion, relative_motion
 from fsfnet.labels import FREE, MOVABLE_CLASSES
@@ -65,6 +66,37 @@ def test_layout_and_determinism(tmp_path: Path) -> None:
             assert len(frame["ego2global_translation"]) == 3
             assert np.isclose(np.linalg.norm(frame["ego2global_rotation"]), 1.0)
             assert frame["gt_ego_fut_trajs"].shape == (6, 2) and sum(frame["pose_mode"]) == 1
+
+
+def test_a_test_split_follows_val_and_is_written_only_when_asked(tmp_path: Path) -> None:
+    assert split_sizes(10) == (8, 2, 0)
+    assert split_sizes(10, split_test=3) == (6, 1, 3)  # a fifth of the 7 left
+    assert split_sizes(5, 1, 2) == (2, 1, 2)
+    with pytest.raises(InputError, match="split_test"):
+        split_sizes(3, split_test=4)
+    with pytest.raises(InputError, match="split_val"):
+        split_sizes(3, 2, 2)
+    generate(
+        tmp_path / "t",
+        scenes=4,
+        frames=2,
+        seed=1,
+        grid=SMALL,
+        split_val=1,
+        split_test=2,
+        progress=False,
+    )
+    scenes = {}
+    for split in ("train", "val", "test"):
+        with open(tmp_path / "t" / info_file_name(split), "rb") as handle:
+            scenes[split] = list(pickle.load(handle)["infos"])
+    assert scenes == {
+        "train": ["scene-0000"],
+        "val": ["scene-0001"],
+        "test": ["scene-0002", "scene-0003"],
+    }
+    generate(tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False)
+    assert not (tmp_path / "n" / info_file_name("test")).exists()
 
 
 def test_bad_arguments() -> None:

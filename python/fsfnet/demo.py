@@ -2,7 +2,8 @@
 
 1. writes a small synthetic driving dataset into ``OUT/data`` (kept for the next run);
 2. trains the ``tiny`` preset through the three stages within a time budget;
-3. evaluates Copy-Paste, BEV-Flow, VQ-Mamba and FSF-Net on the held-out synthetic scenes;
+3. evaluates Copy-Paste, BEV-Flow, VQ-Mamba and FSF-Net on held-out ``test`` scenes, apart
+   from the ``val`` scenes that picked the kept checkpoints;
 4. prints the table (Next-1..4, IoU, mIoU), writes ``results.json`` / ``results.csv``, the
    Markdown tables and pictures into ``OUT`` and says where everything is.
 """
@@ -39,7 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
     parser.add_argument("--train-scenes", type=int, default=8, help="synthetic training scenes")
-    parser.add_argument("--val-scenes", type=int, default=2, help="held-out synthetic scenes")
+    parser.add_argument(
+        "--val-scenes", type=int, default=1, help="synthetic scenes that pick the checkpoints"
+    )
+    parser.add_argument(
+        "--test-scenes", type=int, default=2, help="held-out synthetic scenes of the evaluation"
+    )
     parser.add_argument("--frames", type=int, default=30, help="frames per synthetic scene")
     parser.add_argument(
         "--grid",
@@ -74,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.minutes > 0:
         raise InputError(f"--minutes must be > 0, got {args.minutes}")
-    for name in ("train_scenes", "val_scenes", "frames", "threads"):
+    for name in ("train_scenes", "val_scenes", "test_scenes", "frames", "threads"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     import torch
@@ -97,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
 
     results = _evaluate(cfg, data, out, checkpoint, args)
     print(
-        f"\n4D occupancy forecasting on {results.samples} held-out synthetic windows "
+        f"\n4D occupancy forecasting on {results.samples} windows of the held-out test scenes "
         f"({results.protocol} protocol: IoU / mIoU in %, mIoU over classes 0..16, "
         "absent classes count 100)"
     )
@@ -139,6 +145,7 @@ def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespac
     marker = root / "demo-dataset.txt"
     wanted = (
         f"grid={list(grid)} train={args.train_scenes} val={args.val_scenes} "
+        f"test={args.test_scenes} "
         f"frames={args.frames} seed={args.seed}\n"
     )
     if marker.is_file() and marker.read_text() == wanted:
@@ -146,11 +153,12 @@ def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespac
     print(f"generating a synthetic dataset into {root} ...")
     generate(
         root,
-        scenes=args.train_scenes + args.val_scenes,
+        scenes=args.train_scenes + args.val_scenes + args.test_scenes,
         frames=args.frames,
         seed=args.seed,
         grid=grid,
         split_val=args.val_scenes,
+        split_test=args.test_scenes,
     )
     marker.write_text(wanted)
     return root
@@ -181,11 +189,11 @@ def _evaluate(
     from fsfnet.evaluate.methods import build_method
     from fsfnet.evaluate.runner import evaluate
 
-    windows = OccWindows(data, "val", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
-    val = EveryOther(windows)
+    windows = OccWindows(data, "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
+    test = EveryOther(windows)
     device = None if args.device == "auto" else args.device
     methods = [build_method(name, str(checkpoint), device) for name in METHODS]
-    results = evaluate(val, methods, "occworld", batch_size=2, keep_examples=args.pictures)
+    results = evaluate(test, methods, "occworld", batch_size=2, keep_examples=args.pictures)
     report.write_results(results, out)
     (out / "results.md").write_text(report.markdown(results))
     if args.pictures:

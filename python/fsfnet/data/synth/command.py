@@ -29,7 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="K",
-        help="the last K scenes form the val split (default: a fifth)",
+        help="the K scenes before the test ones form the val split (default: a fifth)",
+    )
+    parser.add_argument(
+        "--split-test",
+        type=int,
+        default=0,
+        metavar="K",
+        help="the last K scenes form a test split, apart from val (default: none)",
     )
     knobs = parser.add_argument_group(
         "imperfections and traffic (defaults: the realistic, hard setting)"
@@ -112,10 +119,12 @@ def run(args: argparse.Namespace) -> int:
         args.seed,
         grid=tuple(args.grid),
         split_val=args.split_val,
+        split_test=args.split_test,
         **knobs_from(args),
     )
     print(f"wrote {args.scenes} scenes x {args.frames} frames to {out}")
-    sizes = dict(zip(("train", "val"), split_sizes(args.scenes, args.split_val), strict=True))
+    counts = split_sizes(args.scenes, args.split_val, args.split_test)
+    sizes = dict(zip(("train", "val"), counts[:2], strict=True))
     for split, size in sizes.items():
         if size == 0:
             print(
@@ -133,7 +142,7 @@ def print_stats(root: object, grid: tuple[int, int, int]) -> None:
     """Class distribution against real Occ3D and Copy-Paste at Next-1 on each split."""
     from pathlib import Path
 
-    from fsfnet.data.occ3d import find_info_file, load_labels, read_scenes
+    from fsfnet.data.occ3d import find_info_file, info_file_name, load_labels, read_scenes
     from fsfnet.data.synth.stats import (
         COPY_PASTE_PROTOCOL,
         copy_last_scores,
@@ -142,7 +151,8 @@ def print_stats(root: object, grid: tuple[int, int, int]) -> None:
     )
 
     root = Path(str(root))
-    for split in ("train", "val"):
+    splits = ["train", "val"] + (["test"] if (root / info_file_name("test")).is_file() else [])
+    for split in splits:
         scenes = read_scenes(find_info_file(root, split), root / "gts")
         if not scenes:
             print(f"{split}: no scenes")

@@ -77,13 +77,19 @@ def write_scene(gts: Path, scene: str, data: SceneData, infos: list[dict[str, An
         save_npz(folder / "labels.npz", arrays)
 
 
-def split_sizes(scenes: int, split_val: int | None = None) -> tuple[int, int]:
-    """(train, val) scene counts of :func:`generate`; ``split_val`` None: a fifth, >= 1."""
+def split_sizes(
+    scenes: int, split_val: int | None = None, split_test: int = 0
+) -> tuple[int, int, int]:
+    """(train, val, test) scene counts of :func:`generate`; ``split_val`` None: a fifth of
+    the scenes left after the test ones, >= 1."""
+    if not 0 <= split_test <= scenes:
+        raise InputError(f"split_test must be in [0, scenes={scenes}], got {split_test}")
+    rest = scenes - split_test
     if split_val is None:
-        split_val = max(1, scenes // 5) if scenes >= 2 else 0
-    if not 0 <= split_val <= scenes:
-        raise InputError(f"split_val must be in [0, scenes={scenes}], got {split_val}")
-    return scenes - split_val, split_val
+        split_val = max(1, rest // 5) if rest >= 2 else 0
+    if not 0 <= split_val <= rest:
+        raise InputError(f"split_val must be in [0, scenes - split_test = {rest}], got {split_val}")
+    return rest - split_val, split_val, split_test
 
 
 def generate(
@@ -94,19 +100,22 @@ def generate(
     *,
     grid: tuple[int, int, int] = (200, 200, 16),
     split_val: int | None = None,
+    split_test: int = 0,
     progress: bool = True,
     **knobs: Any,
 ) -> Path:
     """Write ``scenes`` synthetic scenes of ``frames`` frames into ``out`` (Occ3D layout).
 
-    The last ``split_val`` scenes (default a fifth, at least one when there are two or more)
-    form the ``val`` split, the rest ``train``. ``knobs`` are :class:`SynthConfig` fields
+    The last ``split_test`` scenes form a ``test`` split (written only when > 0: Occ3D has
+    none; it keeps a final evaluation apart from the scenes that pick checkpoints), the
+    ``split_val`` before them (default a fifth, at least one when there are two or more) the
+    ``val`` split, the rest ``train``. ``knobs`` are :class:`SynthConfig` fields
     (``border_noise``, ``flicker``, ``occlusion``, ``holes``, ``density``, ``hills``, ``roughness``,
     ``pose_jitter_deg``). Scene ``i`` depends only on ``(seed, i)``. Returns ``out``.
     """
     if scenes < 1 or frames < 1:
         raise InputError(f"scenes and frames must be >= 1, got {scenes}, {frames}")
-    split_val = split_sizes(scenes, split_val)[1]
+    train_count, val_count, _ = split_sizes(scenes, split_val, split_test)
     unknown = set(knobs) - set(SynthConfig.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown synth knob(s) {sorted(unknown)}")
@@ -117,13 +126,16 @@ def generate(
     gts = out / "gts"
     gts.mkdir(parents=True, exist_ok=True)
     splits: dict[str, dict[str, list]] = {"train": {}, "val": {}}
+    if split_test:
+        splits["test"] = {}
+    names = ["train"] * train_count + ["val"] * val_count + ["test"] * split_test
     for i in tqdm(range(scenes), desc="synth scenes", unit="scene", disable=not progress or None):
         rng = np.random.default_rng([seed, i])
         name = f"scene-{i:04d}"
         data = make_scene(rng, frames, config)
         infos = frame_infos(name, data, rng)
         write_scene(gts, name, data, infos)
-        splits["val" if i >= scenes - split_val else "train"][name] = infos
+        splits[names[i]][name] = infos
     for split, infos_by_scene in splits.items():
         meta = {
             "version": "fsfnet-synth-1",
