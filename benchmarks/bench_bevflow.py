@@ -307,8 +307,9 @@ def main() -> None:
         " instruction counts\n(valgrind cachegrind, one thread) are the repeatable measure."
     )
     print(
-        f"Engine vector instructions: {bevflow.SIMD} (cap them with FSFNET_SIMD=baseline|avx2;"
-        " valgrind runs\nhide AVX-512, so instruction counts are of avx2 at most).\n"
+        f"Engine vector instructions: {bevflow.SIMD} (cap them with"
+        " FSFNET_SIMD=baseline|avx2|avx512;\nvalgrind runs hide AVX-512, so instruction counts"
+        " are of avx2 at most).\n"
     )
     rng = np.random.default_rng(args.seed)
     drives = [drive(rng) for _ in range(args.sequences)]

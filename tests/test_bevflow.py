@@ -373,6 +373,8 @@ np.savez(
 def test_the_baseline_instruction_set_gives_the_same_results(
     drives: list[tuple[np.ndarray, np.ndarray]], tmp_path: Path
 ) -> None:
+    if bevflow.SIMD in ("baseline", "native"):
+        pytest.skip(f"this process runs {bevflow.SIMD!r} code already: nothing to compare")
     history = drives[0][0][:4]
     batch = np.stack([frames[:4] for frames, _ in drives[:2]])
     h = np.array([[0.99, -0.12, 4.3], [0.11, 1.01, -2.7], [2e-4, -1e-4, 1.0]])
@@ -384,8 +386,7 @@ def test_the_baseline_instruction_set_gives_the_same_results(
         check=True,
     )
     baseline = np.load(tmp_path / "out.npz")
-    assert str(baseline["simd"]) in ("baseline", "native")
-    assert bevflow.SIMD in ("avx512", "avx2", "baseline", "native")
+    assert str(baseline["simd"]) == "baseline"
     np.testing.assert_array_equal(baseline["forecast"], bevflow.forecast(history, steps=3))
     np.testing.assert_array_equal(baseline["batch"], bevflow.forecast(batch, steps=2))
     np.testing.assert_array_equal(baseline["warp"], bevflow.warp(history[-1], h))
@@ -462,6 +463,15 @@ POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
 def test_bad_input_raises_a_named_input_error(call, argument: str) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(InputError, match=rf"^{argument}: expected"):
         call()
+
+
+def test_a_bad_sequence_of_a_batch_is_named() -> None:
+    batch = np.stack([HISTORY] * 4)
+    batch[1, 0, 0, 0, 0] = 18
+    batch[3, 1, 2, 2, 1] = 40
+    for threads in (1, 2):
+        with pytest.raises(InputError, match=r"^history: sequence 1: expected labels"):
+            bevflow.forecast(batch, threads=threads)
 
 
 def test_input_error_is_a_value_error() -> None:

@@ -44,12 +44,12 @@ SIMD: str = _bevflow.SIMD
 """Vector instructions the engine uses: ``"avx512"``, ``"avx2"``, ``"baseline"`` (SSE2) on
 x86-64, ``"native"`` elsewhere."""
 
-_cap = os.environ.get("FSFNET_SIMD")
-if _cap is not None and _cap.strip().lower() not in ("baseline", "avx2", "avx512"):
+_cap = os.environ.get("FSFNET_SIMD", "").strip()
+if _cap and _cap.lower() not in ("baseline", "avx2", "avx512"):
     warnings.warn(
         f"FSFNET_SIMD={_cap!r} is none of baseline, avx2, avx512 and is ignored: "
         f"the engine uses {SIMD}",
-        stacklevel=2,
+        stacklevel=1,
     )
 
 Motion = Literal["last-pair", "constant-velocity"]

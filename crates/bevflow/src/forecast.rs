@@ -60,8 +60,8 @@ pub fn forecast(
     Ok(out)
 }
 
-/// [`forecast`] into `out` (`B * steps * X * Y * Z` voxels, any contents: every voxel is
-/// written), so that a caller can hand memory that was never zero-filled.
+/// [`forecast`] into `out` (`B * steps * X * Y * Z` voxels, any contents: on success every
+/// voxel is written), so that a caller can hand memory that was never zero-filled.
 pub fn forecast_into(
     history: &[u8],
     batch: usize,
@@ -103,7 +103,9 @@ pub fn forecast_into(
     let seq_in = frames * grid.voxels();
     let one = |(b, (dst, seq)): (usize, (&mut [u8], &[u8]))| -> Result<()> {
         let last = &seq[(frames - 1) * grid.voxels()..];
-        for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses(b, seq)?) {
+        let inverses = inverses(b, seq).map_err(|e| in_sequence(e, b, batch))?;
+        debug_assert_eq!(inverses.len(), steps);
+        for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses) {
             warp_frame(last, grid, &inv, frame);
         }
         Ok(())
@@ -114,10 +116,26 @@ pub fn forecast_into(
             .enumerate()
             .try_for_each(one)
     } else {
-        out.par_chunks_mut(seq_out)
+        // every sequence runs, so that the error returned is the first bad sequence's
+        // whatever the scheduling
+        let results: Vec<Result<()>> = out
+            .par_chunks_mut(seq_out)
             .zip(history.par_chunks(seq_in))
             .enumerate()
-            .try_for_each(one)
+            .map(one)
+            .collect();
+        results.into_iter().collect()
+    }
+}
+
+/// `error` of sequence `b` of a batch of `batch`, which it names when there are several.
+fn in_sequence(error: InputError, b: usize, batch: usize) -> InputError {
+    if batch == 1 {
+        return error;
+    }
+    InputError {
+        message: format!("sequence {b}: {}", error.message),
+        ..error
     }
 }
 
@@ -344,7 +362,7 @@ mod tests {
     #[test]
     fn sixteen_levels_and_every_instruction_set_forecast_alike() {
         // the same scene padded with free voxels to 16 levels takes the single-sequence
-        // path of 16 levels (checked height maps, appended warps), vectorised
+        // path of 16 levels (checked height maps, column warps), vectorised
         let g = grid();
         let history: Vec<u8> = [0, 1, 2, 3].iter().flat_map(|&s| frame(s)).collect();
         let pad = |vol: &[u8]| -> Vec<u8> {
@@ -438,5 +456,27 @@ mod tests {
                 .argument,
             "ego_motion"
         );
+    }
+
+    #[test]
+    fn a_bad_batch_names_its_first_bad_sequence_on_any_thread_count() {
+        let g = grid();
+        let good: Vec<u8> = [0, 1].iter().flat_map(|&s| frame(s)).collect();
+        let mut bad = good.clone();
+        bad[7] = 18;
+        let batch = [&good[..], &good, &bad, &good, &bad].concat();
+        for parallel in [false, true] {
+            let p = ForecastParams {
+                parallel,
+                ..ForecastParams::default()
+            };
+            for _ in 0..8 {
+                let error = forecast(&batch, 5, 2, g, &p, None).unwrap_err();
+                assert_eq!(error.argument, "history");
+                assert!(error.message.starts_with("sequence 2: "), "{error}");
+            }
+        }
+        let alone = forecast(&bad, 1, 2, g, &ForecastParams::default(), None).unwrap_err();
+        assert!(!alone.message.contains("sequence"), "{alone}");
     }
 }

@@ -82,7 +82,8 @@ pub(crate) mod tests {
         pub(crate) static FORCED: Cell<Option<pulp::Arch>> = const { Cell::new(None) };
     }
 
-    /// `f()` run once with every instruction set this CPU has, as `(name, result)`.
+    /// `f()` run once with every instruction set this CPU has, as `(name, result)`. The level
+    /// is forced on the calling thread only: `f` must not hand its work to rayon.
     pub(crate) fn every_level<R>(f: impl Fn() -> R) -> Vec<(&'static str, R)> {
         #[cfg(target_arch = "x86_64")]
         let levels = [Some("baseline"), Some("avx2"), None].map(super::capped);
@@ -91,6 +92,7 @@ pub(crate) mod tests {
         levels
             .into_iter()
             .map(|arch| {
+                debug_assert!(rayon::current_thread_index().is_none());
                 FORCED.set(Some(arch));
                 let out = f();
                 FORCED.set(None);
