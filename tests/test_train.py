@@ -17,8 +17,9 @@ from fsfnet.config import FSFNetConfig
 from fsfnet.data.occ3d import OccWindows
 from fsfnet.data.synth import generate
 from fsfnet.models.fsfnet import FSFNet
+from fsfnet.models.mamba import Mamba
 from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
-from fsfnet.train.trainer import _Plan
+from fsfnet.train.trainer import _Plan, decay_groups
 
 GRID = (32, 32, 16)
 SMALL = [
@@ -213,6 +214,19 @@ def test_bad_training_settings_are_input_errors(
     assert main([*args, "--set", "train.schedule=linear"]) == 2
     assert "train.schedule" in capsys.readouterr().err
     assert main([*args, "--set", "train.nonsense=1"]) == 2
+
+
+def test_only_weight_matrices_decay() -> None:
+    block = Mamba(8, d_state=4)
+    groups = decay_groups([{"params": list(block.parameters()), "lr": 0.5}], 0.01)
+    names = {id(p): n for n, p in block.named_parameters()}
+    by_rate = {g["weight_decay"]: sorted(names[id(p)] for p in g["params"]) for g in groups}
+    assert by_rate == {
+        0.01: ["conv1d.weight", "dt_proj.weight", "in_proj.weight", "out_proj.weight",
+               "x_proj.weight"],
+        0.0: ["A_log", "D", "conv1d.bias", "dt_proj.bias"],
+    }  # fmt: skip
+    assert all(g["lr"] == 0.5 for g in groups)
 
 
 def test_warmup_cosine_schedule_by_hand() -> None:

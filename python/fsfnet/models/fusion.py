@@ -296,7 +296,7 @@ class QualityFusion(nn.Module):
         head = F.linear(
             features.permute(0, 2, 3, 1), self.head.weight.flatten(1), self.head.bias
         )  # (N, X, Y, Z * C)
-        logits = head.reshape(n, x, y, z, c)
+        logits = head.float().reshape(n, x, y, z, c)  # float32 under autocast too
         logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
         logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
 

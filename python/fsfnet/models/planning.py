@@ -115,7 +115,8 @@ class PlanningHead(nn.Module):
         """
         self._check(features, history_traj, target_traj)
         b, f, c, x, y = features.shape
-        history_traj = history_traj.to(features.dtype)
+        # float32 under autocast too: half precision rounds metre-scale positions to 6-12 cm
+        features, history_traj = features.float(), history_traj.float()
         scale = self.cfg.position_scale
 
         pooled = F.adaptive_avg_pool2d(features.reshape(b * f, c, x, y), self.cfg.pool)

@@ -126,7 +126,9 @@ class Predictor(nn.Module):
             x = F.interpolate(x, size=skip.shape[2:], mode="nearest")
             x = self.up_blocks[i](self.merges[i](torch.cat([x, skip], 1)))
         logits = self.head(F.silu(self.head_norm(x)))
-        logits = logits.reshape(batch, self.cfg.future, self.cfg.num_codes, h, w)
+        # float32 from here (autocast leaves the head in half precision): the copy bonus and
+        # the loss are full precision
+        logits = logits.float().reshape(batch, self.cfg.future, self.cfg.num_codes, h, w)
         last = history_codes[:, -1:, None].expand(batch, self.cfg.future, 1, h, w)
         bonus = self.copy_logit.view(1, -1, 1, 1, 1).expand(batch, -1, 1, h, w)
         logits = logits.scatter_add(2, last, bonus)  # + copy_logit[f] at the last code

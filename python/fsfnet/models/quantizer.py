@@ -100,13 +100,16 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def nearest(self, flat: Tensor) -> Tensor:
-        """Index of the nearest code (squared L2) for each row of ``flat (m, c)``."""
+        """Index of the nearest code (squared L2) for each row of ``flat (m, c)``, in float32
+        whatever autocast says: in half precision the large norms cancel and pick wrong codes."""
+        flat = flat.float()
         codebook = self.codebook.detach().float()
-        dist2 = (
-            flat.square().sum(1, keepdim=True)
-            - 2 * flat @ codebook.t()
-            + codebook.square().sum(1)[None]
-        )  # (m, k)
+        with torch.autocast(flat.device.type, enabled=False):
+            dist2 = (
+                flat.square().sum(1, keepdim=True)
+                - 2 * flat @ codebook.t()
+                + codebook.square().sum(1)[None]
+            )  # (m, k)
         return dist2.argmin(1)
 
     def lookup(self, indices: Tensor) -> Tensor:
@@ -162,7 +165,8 @@ def _random_rows(flat: Tensor, count: int) -> Tensor:
 
 def _lloyd_step(flat: Tensor, centers: Tensor) -> Tensor:
     """One k-means step: each center moves to the mean of its rows (unused ones stay)."""
-    dist2 = centers.square().sum(1)[None] - 2 * flat @ centers.t()  # (m, k), up to a row term
+    with torch.autocast(flat.device.type, enabled=False):  # float32, as in nearest()
+        dist2 = centers.square().sum(1)[None] - 2 * flat @ centers.t()  # (m, k), up to a row term
     assign = dist2.argmin(1)
     sums = torch.zeros_like(centers).index_add_(0, assign, flat)
     counts = torch.bincount(assign, minlength=centers.shape[0]).float()[:, None]

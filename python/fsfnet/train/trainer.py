@@ -123,8 +123,11 @@ class Trainer:
         self.module = ctx.wrap(stage.module)
         lr = train_cfg.lr(stage.name)
         groups = getattr(stage, "param_groups", None)  # a stage may give parts their own lr
-        params = groups(lr) if groups else [p for p in stage.module.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=train_cfg.weight_decay)
+        if groups:
+            params = groups(lr)
+        else:
+            params = [{"params": [p for p in stage.module.parameters() if p.requires_grad]}]
+        self.optimizer = torch.optim.AdamW(decay_groups(params, train_cfg.weight_decay), lr=lr)
         self.plan = _Plan(1, train_cfg.warmup_steps, train_cfg.schedule, train_cfg.min_lr_ratio)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.plan.factor)
         use_amp = train_cfg.amp and ctx.device.type == "cuda"
@@ -147,7 +150,13 @@ class Trainer:
             )
         load_weights(self.model, payload, path)
         if payload["optimizer"] is not None:
-            self.optimizer.load_state_dict(payload["optimizer"])
+            try:
+                self.optimizer.load_state_dict(payload["optimizer"])
+            except ValueError as error:  # parameter groups of another model or version
+                raise CheckpointError(
+                    f"cannot resume the optimizer from {path}: {error}; train the stage "
+                    "afresh (without --resume)"
+                ) from error
         if payload["scheduler"] is not None:
             self.scheduler.load_state_dict(payload["scheduler"])
         self.step = int(payload["step"])
@@ -343,6 +352,22 @@ class Trainer:
                 save_checkpoint(self.out_dir / "best.pt", **state)
         self.ctx.barrier()
         return last
+
+
+def decay_groups(groups: list[dict[str, Any]], weight_decay: float) -> list[dict[str, Any]]:
+    """``groups`` split for AdamW so that only weight matrices and kernels decay: biases, norm
+    scales (1-D) and parameters flagged ``_no_weight_decay`` (Mamba's ``A_log``, ``D``, dt bias,
+    whose decay would pull every state towards no memory) keep ``weight_decay`` 0."""
+    out = []
+    for group in groups:
+        params = list(group["params"])
+        keep = [p for p in params if p.ndim < 2 or getattr(p, "_no_weight_decay", False)]
+        kept = {id(p) for p in keep}
+        decay = [p for p in params if id(p) not in kept]
+        for chosen, rate in ((decay, weight_decay), (keep, 0.0)):
+            if chosen:
+                out.append({**group, "params": chosen, "weight_decay": rate})
+    return out
 
 
 def _score(metrics: dict[str, float]) -> float | None:
