@@ -49,7 +49,10 @@ def test_l2_straight_mean_up_to_t_and_at_t() -> None:
     assert report.l2["2s"] == pytest.approx(1.25)
     assert report.l2["0.5s"] == pytest.approx(0.5)
     assert report.l2["avg"] == pytest.approx(1.0)  # mean of 1 s and 2 s
-    assert report.collision["1s"] == 0.0
+    assert np.isnan(report.collision["1s"])  # no obstacle maps: not measured, not 0
+    ahead = np.zeros((1, 4, 200, 200), bool)
+    metrics.update(_straight(1.0), _straight(1.0), ahead)  # a measured batch: 0 of 1
+    assert metrics.compute().collision["1s"] == 0.0
 
 
 def test_l2_curved_against_closed_form() -> None:

@@ -212,11 +212,13 @@ class PlanningMetrics:
         self.collision_sum = np.zeros(steps)
         self.excluded = np.zeros(steps, dtype=np.int64)
         self.samples = 0
+        self.collision_samples = 0  # samples that came with obstacle maps
 
     def update(self, pred: np.ndarray, gt: np.ndarray, obstacles: np.ndarray | None) -> None:
         """Add a batch: trajectories ``(B, F, 2)``, obstacle maps bool ``(B, F, X, Y)``.
 
-        Without obstacle maps only L2 is accumulated (collision stays 0).
+        Without obstacle maps only L2 is accumulated; collision is the rate over the samples
+        that had them (NaN, not measured, when none had).
         """
         distances = l2_per_step(pred, gt)
         if distances.shape[1] != self.steps:
@@ -227,13 +229,15 @@ class PlanningMetrics:
             hits = ego_collisions(pred, obstacles, self.voxel_size, self.rotate)
             self.collision_sum += (hits & ~gt_hits).sum(axis=0)
             self.excluded += gt_hits.sum(axis=0)
+            self.collision_samples += distances.shape[0]
         self.samples += distances.shape[0]
 
     def compute(self) -> PlanningReport:
         """Means over the samples seen so far."""
         n = max(self.samples, 1)
         l2_step = self.l2_sum / n
-        col_step = 100.0 * self.collision_sum / n
+        measured = self.collision_samples or np.nan
+        col_step = 100.0 * self.collision_sum / measured
         cumulative = np.arange(1, self.steps + 1)
         return PlanningReport(
             samples=self.samples,
