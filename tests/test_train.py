@@ -186,8 +186,9 @@ def test_resume_continues_the_step_count_exactly(dataset: Path, tmp_path: Path) 
     assert main([*args, "--resume"]) == 0
     resumed = load_checkpoint(stage / "last.pt")
     assert (resumed["step"], resumed["epoch"]) == (2, 2)
-    new = [r for r in _log(out)[lines_before:] if r["split"] == "train"]
-    assert [r["step"] for r in new] == [2]
+    new = _log(out)[lines_before:]
+    assert new[0] == {**new[0], "event": "resume", "stage": "tokenizer", "step": 1}
+    assert [r["step"] for r in new if r.get("split") == "train"] == [2]
     # CPU kernels are not bit-reproducible (threaded reductions: two fresh runs differ by
     # ~1e-5), so "the same run" means far closer than the last epoch's own change
     final = uninterrupted["model"]
@@ -197,6 +198,31 @@ def test_resume_continues_the_step_count_exactly(dataset: Path, tmp_path: Path) 
     assert gap < 1e-3 and gap < moved / 10, (gap, moved)
     exact = [k for k, v in final.items() if not v.is_floating_point()]
     assert all(torch.equal(resumed["model"][k], final[k]) for k in exact)
+
+
+def test_resume_keeps_the_runs_config_and_a_failed_start_writes_none(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    base = ["train", "--data", str(dataset), "--stage", "tokenizer", "--device", "cpu"]
+    args = [*base, "--out", str(out), *SMALL, "--set", "train.tokenizer_epochs=1"]
+    assert main(args) == 0
+    saved = (out / "config.json").read_text()
+    # no --set this time: the run's grid and epoch count, not the preset's 200 x 200 and 8
+    assert main([*base, "--out", str(out), "--resume"]) == 0
+    assert "resuming with the run's config" in capsys.readouterr().out
+    assert (out / "config.json").read_text() == saved
+    assert load_checkpoint(out / "tokenizer" / "last.pt")["epoch"] == 1
+    # the newest keep_epochs epoch checkpoints stay, best.pt and last.pt with them
+    longer = [*args[:-1], "train.tokenizer_epochs=4", "--set", "train.keep_epochs=2"]
+    assert main([*longer, "--out", str(tmp_path / "keep")]) == 0
+    kept = sorted(p.name for p in (tmp_path / "keep" / "tokenizer").glob("*.pt"))
+    assert kept == ["best.pt", "epoch-003.pt", "epoch-004.pt", "last.pt"]
+    # a grid the dataset does not have fails before anything is written
+    bad = tmp_path / "bad"
+    assert main([*base, "--out", str(bad), "--set", "data.grid=[16,16,16]"]) == 2
+    assert "--set data.grid=" in capsys.readouterr().err
+    assert not bad.exists()
 
 
 def test_fusion_without_earlier_stages_is_a_clear_error(

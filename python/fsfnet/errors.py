@@ -21,3 +21,7 @@ class DataError(FsfnetError, ValueError):
 
 class CheckpointError(FsfnetError, ValueError):
     """A checkpoint cannot be read or does not match the model it is loaded into."""
+
+
+class TrainingError(FsfnetError, FloatingPointError):
+    """Training diverged (a loss that is NaN or inf); the message says what to change."""

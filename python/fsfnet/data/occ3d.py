@@ -124,7 +124,10 @@ def load_labels(path: Path, grid: tuple[int, int, int], keys: tuple[str, ...] = 
     out = {}
     for key, array in arrays.items():
         if array.shape != tuple(grid):
-            raise DataError(f"{path}: {key} has shape {array.shape}, expected {tuple(grid)}")
+            raise DataError(
+                f"{path}: {key} has shape {array.shape}, expected {tuple(grid)}; give the "
+                "dataset's grid (--grid X Y Z, or --set data.grid=[X,Y,Z] for fsfnet train)"
+            )
         if not (np.issubdtype(array.dtype, np.integer) or array.dtype == np.bool_):
             raise DataError(f"{path}: {key} has dtype {array.dtype}, expected an integer type")
         if key == "semantics":

@@ -34,7 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one config field, e.g. train.fusion_lr=5e-4 (repeatable)",
     )
     parser.add_argument("--out", type=Path, default=Path("runs/fsfnet"), help="output folder")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/<stage>/last.pt")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/<stage>/last.pt with the run's OUT/config.json (then --set)",
+    )
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     parser.add_argument(
         "--threads",
@@ -68,9 +72,15 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    cfg = load_config(args.preset, args.config, args.overrides)
+    saved = args.out / "config.json"
+    # a resumed run continues with its own config, not the preset's defaults
+    keep_saved = args.resume and args.config is None and saved.is_file()
+    cfg = load_config(args.preset, saved if keep_saved else args.config, args.overrides)
     stages = STAGES if args.stage == "all" else (args.stage,)
     ctx = init_distributed(args.device)
+    if keep_saved and ctx.is_main:
+        changes = f", changed by {len(args.overrides)} --set" if args.overrides else ""
+        print(f"resuming with the run's config {saved}{changes}")
     try:
         results = run_stages(cfg, StageRun(args.data, args.out, stages, args.resume), ctx)
     finally:

@@ -42,6 +42,9 @@ class TrainConfig:
     # so the trajectory cannot trade occupancy quality for itself (the head still reads them).
     planning_detach: bool = True
     val_every: int = 1  # validate (and keep a checkpoint) every N epochs
+    # epoch-NNN.pt files kept per stage, the newest (0: every one); best.pt and last.pt stay.
+    # A paper-preset checkpoint is tens of MB and a stage has up to 200 epochs.
+    keep_epochs: int = 5
     # The fusion stage also validates every N optimizer steps inside an epoch, updating
     # best.pt only (0: off): the demo's time-limited fusion is shorter than an epoch.
     fusion_val_steps: int = 0
@@ -94,6 +97,7 @@ class TrainConfig:
                 raise InputError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
         for name in (
             "warmup_steps",
+            "keep_epochs",
             "workers",
             "val_batches",
             "grad_clip",

@@ -373,13 +373,15 @@ def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, 
 
     cfg.train.check()
     torch.manual_seed(cfg.train.seed)
+    h, f, grid = cfg.data.history, cfg.data.future, cfg.data.grid
+    train_windows = OccWindows(run.data, "train", h, f, grid=grid)
+    train_windows[0]  # reads one frame: a wrong grid fails here, before anything is written
+    train_set = WindowDataset(train_windows)  # type: ignore[arg-type]
+    val_set = WindowDataset(OccWindows(run.data, "val", h, f, grid=grid))  # type: ignore[arg-type]
     if ctx.is_main:
         run.out.mkdir(parents=True, exist_ok=True)
         cfg.save(run.out / "config.json")
     log = MetricsLog(run.out / "metrics.jsonl" if ctx.is_main else None)
-    h, f, grid = cfg.data.history, cfg.data.future, cfg.data.grid
-    train_set = WindowDataset(OccWindows(run.data, "train", h, f, grid=grid))  # type: ignore[arg-type]
-    val_set = WindowDataset(OccWindows(run.data, "val", h, f, grid=grid))  # type: ignore[arg-type]
     loader_args = {
         "batch_size": cfg.train.batch_size,
         "num_workers": cfg.train.workers,
@@ -404,7 +406,19 @@ def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, 
             stage = STAGE_TYPES[stage_name](model, ctx.device)
             trainer = Trainer(stage, *trainer_args)
             trainer.resume(resume_from)
+            log.write(
+                {
+                    "stage": stage_name,
+                    "event": "resume",
+                    "step": trainer.step,
+                    "from": str(resume_from),
+                }
+            )
         else:
+            if run.resume and ctx.is_main:
+                print(
+                    f"{stage_name}: nothing to resume ({resume_from} does not exist), training it"
+                )
             start = previous_checkpoint(run.out, stage_name)
             if start is not None:
                 if not start.exists():

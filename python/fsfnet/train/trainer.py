@@ -5,7 +5,8 @@ A :class:`Stage` says what is trained (``module``, whose ``forward(**inputs)`` r
 running the frozen parts) and how it is validated. :class:`Trainer` does the rest: AdamW
 with a warm-up + cosine schedule, gradient clipping, mixed precision on CUDA,
 DistributedDataParallel, a progress bar, the JSONL metrics log and the checkpoints
-(``epoch-NNN.pt`` per validated epoch, ``best.pt`` by validation mIoU, ``last.pt``).
+(``epoch-NNN.pt`` per validated epoch, the newest ``keep_epochs`` kept; ``best.pt`` by
+validation mIoU; ``last.pt``).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from fsfnet.errors import CheckpointError
+from fsfnet.errors import CheckpointError, TrainingError
 from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from fsfnet.train.config import TrainConfig
 from fsfnet.train.distributed import DistContext, unwrap
@@ -251,7 +252,7 @@ class Trainer:
             _, losses = self.module(**inputs)
         loss = losses["loss"]
         if not torch.isfinite(loss.detach()):
-            raise FloatingPointError(
+            raise TrainingError(
                 f"{self.stage.name} loss is {loss.item()} at step {self.step}; "
                 f"lower train.{self.stage.name}_lr or enable train.grad_clip"
             )
@@ -268,6 +269,14 @@ class Trainer:
         return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}, samples
 
     # -- bookkeeping ----------------------------------------------------------------------
+
+    def _drop_old_epochs(self) -> None:
+        """Delete all but the newest ``keep_epochs`` epoch checkpoints (0 keeps them all)."""
+        keep = self.cfg.keep_epochs
+        if keep > 0:
+            numbered = [p for p in self.out_dir.glob("epoch-*.pt") if p.stem[6:].isdigit()]
+            for old in sorted(numbered, key=lambda p: int(p.stem[6:]))[:-keep]:
+                old.unlink()
 
     def _done(self) -> bool:
         return self.step >= self.plan.total
@@ -348,6 +357,7 @@ class Trainer:
             if epoch_end:
                 save_checkpoint(self.out_dir / f"epoch-{self.epoch:03d}.pt", **state)
                 save_checkpoint(last, **state)
+                self._drop_old_epochs()
             if improved or not (self.out_dir / "best.pt").exists():
                 save_checkpoint(self.out_dir / "best.pt", **state)
         self.ctx.barrier()
