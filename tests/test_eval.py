@@ -208,18 +208,19 @@ def test_eval_command_end_to_end(dataset: Path, tmp_path: Path) -> None:
     assert float(miou_row["value"]) == pytest.approx(expected.horizons[0].miou)
     assert all((r["protocol"], r["history"], r["future"]) == ("occworld", "4", "4") for r in rows)
     assert {r["kind"] for r in rows} == {"occupancy", "planning"}
-    assert (out / "sample_000_bev.png").stat().st_size > 10_000
-    assert (out / "sample_000_3d.png").stat().st_size > 10_000
+    assert len(list(out.glob("scene-*_t*_bev.png"))) == 1
+    assert next(out.glob("scene-*_t*_3d.png")).stat().st_size > 10_000
 
 
 def test_vis_command_writes_pictures(dataset: Path, tmp_path: Path) -> None:
     argv = ["vis", "--data", str(dataset), "--method", "copy", "--history", "3", "--future", "2"]
     argv += ["--grid", *map(str, GRID), "--out", str(tmp_path), "--n", "2", "--voxels", "0"]
     assert main(argv) == 0
-    assert sorted(p.name for p in tmp_path.glob("*.png")) == [
-        "sample_000_bev.png",
-        "sample_001_bev.png",
-    ]
+    names = ["scene-0001_t000_bev.png", "scene-0001_t001_bev.png"]
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == names
+    # a later window adds its picture beside the others instead of overwriting the first
+    assert main([*argv[:-4], "--n", "1", "--start", "2", "--voxels", "0"]) == 0
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == [*names, "scene-0001_t002_bev.png"]
 
 
 def test_synth_then_eval_end_to_end(tmp_path: Path) -> None:
@@ -298,3 +299,8 @@ def test_data_sizes_default_to_the_checkpoints(dataset: Path, tmp_path: Path) ->
     torch.save({"model": {}}, checkpoint)
     with pytest.raises(CheckpointError, match=r"model\.pt"):
         open_data(parser.parse_args(base))
+    whole = checkpoint.read_bytes()
+    for damaged in (b"not a checkpoint at all", whole[: len(whole) // 2]):
+        checkpoint.write_bytes(damaged)
+        with pytest.raises(CheckpointError, match=r"model\.pt: not a torch checkpoint"):
+            open_data(parser.parse_args(base))

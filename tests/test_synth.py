@@ -97,6 +97,18 @@ def test_a_test_split_follows_val_and_is_written_only_when_asked(tmp_path: Path)
     }
     generate(tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False)
     assert not (tmp_path / "n" / info_file_name("test")).exists()
+    # written again without a test split: the old one, whose scenes are now val, is gone
+    generate(tmp_path / "t", scenes=4, frames=2, seed=1, grid=SMALL, split_val=1, progress=False)
+    assert not (tmp_path / "t" / info_file_name("test")).exists()
+    # a folder holding another dataset's pickles is refused before anything is written
+    foreign = tmp_path / "n" / info_file_name("val")
+    with open(foreign, "wb") as handle:
+        pickle.dump({"infos": {}, "metadata": {"version": "someone else's"}}, handle)
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "n").rglob("*") if p.is_file()}
+    with pytest.raises(InputError, match="not from fsfnet synth"):
+        generate(tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False)
+    after = {p: p.stat().st_mtime_ns for p in (tmp_path / "n").rglob("*") if p.is_file()}
+    assert after == before
 
 
 def test_bad_arguments() -> None:

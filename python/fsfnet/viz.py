@@ -266,7 +266,9 @@ def draw_examples(
     a sequence or as the :class:`~fsfnet.evaluate.runner.Results` that kept them.
 
     One BEV figure per example and a 3D view (ground truth and each forecast at Next-1)
-    for the first ``voxels`` examples. Returns the written paths.
+    for the first ``voxels`` examples, named ``{scene}_t{start}_bev.png`` / ``_3d.png`` (by
+    position, ``sample_{i}``, when a sample does not say where it comes from). Returns the
+    written paths.
     """
     from fsfnet.evaluate.methods import display_name
 
@@ -275,7 +277,11 @@ def draw_examples(
     paths = []
     for i, example in enumerate(examples):
         sample = example.sample
-        name = f"sample_{i:03d}"
+        # named by the window, so that pictures of other windows never overwrite these
+        if "scene" in sample and "start" in sample:
+            name = f"{sample['scene']}_t{int(sample['start']):03d}"
+        else:
+            name = f"sample_{i:03d}"
         title = f"{sample.get('scene', '')} start {sample.get('start', '')}".strip()
         labels = {display_name(k): v for k, v in example.labels.items()}
         trajs = {display_name(k): v for k, v in example.trajs.items() if k in example.labels}

@@ -83,6 +83,11 @@ def checkpoint_data_config(path: str) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint file {path} does not exist")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch's own message advises unsafe loading: not repeated
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: not a torch checkpoint ({type(err).__name__})"
+        ) from err
+    try:
         data = checkpoint["config"]["data"]
         return {
             "history": int(data["history"]),

@@ -123,6 +123,7 @@ def generate(
     config = replace(SynthConfig(), grid=(size_x, size_y, size_z), **knobs)
     config.validate()
     out = Path(out)
+    _refuse_foreign_pickles(out)
     gts = out / "gts"
     gts.mkdir(parents=True, exist_ok=True)
     splits: dict[str, dict[str, list]] = {"train": {}, "val": {}}
@@ -145,4 +146,25 @@ def generate(
         }
         with open(out / info_file_name(split), "wb") as handle:
             pickle.dump({"infos": infos_by_scene, "metadata": meta}, handle)
+    for split in {"train", "val", "test"} - splits.keys():
+        # an earlier run's split: its scenes may now belong to another split
+        (out / info_file_name(split)).unlink(missing_ok=True)
     return out
+
+
+def _refuse_foreign_pickles(out: Path) -> None:
+    """Fail before writing anything if ``out`` holds info pickles that fsfnet synth did not
+    write (a real dataset's, say), since generating overwrites or deletes them."""
+    for split in ("train", "val", "test"):
+        path = out / info_file_name(split)
+        if not path.is_file():
+            continue
+        try:
+            with open(path, "rb") as handle:
+                version = str(pickle.load(handle)["metadata"]["version"])
+        except Exception:  # anything unreadable or foreign is not ours to replace
+            version = ""
+        if not version.startswith("fsfnet-synth"):
+            raise InputError(
+                f"{path} is not from fsfnet synth: write the synthetic dataset elsewhere"
+            )
