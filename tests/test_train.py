@@ -218,6 +218,11 @@ def test_resume_keeps_the_runs_config_and_a_failed_start_writes_none(
     assert main([*longer, "--out", str(tmp_path / "keep")]) == 0
     kept = sorted(p.name for p in (tmp_path / "keep" / "tokenizer").glob("*.pt"))
     assert kept == ["best.pt", "epoch-003.pt", "epoch-004.pt", "last.pt"]
+    # training again over a finished run needs to say whether to continue or replace it
+    stamp = (out / "tokenizer" / "last.pt").stat().st_mtime_ns
+    assert main(args) == 2
+    assert "--resume continues it" in capsys.readouterr().err
+    assert (out / "tokenizer" / "last.pt").stat().st_mtime_ns == stamp
     # a grid the dataset does not have fails before anything is written
     bad = tmp_path / "bad"
     assert main([*base, "--out", str(bad), "--set", "data.grid=[16,16,16]"]) == 2

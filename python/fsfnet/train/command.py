@@ -34,10 +34,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one config field, e.g. train.fusion_lr=5e-4 (repeatable)",
     )
     parser.add_argument("--out", type=Path, default=Path("runs/fsfnet"), help="output folder")
-    parser.add_argument(
+    again = parser.add_mutually_exclusive_group()  # where OUT holds an earlier run
+    again.add_argument(
         "--resume",
         action="store_true",
         help="continue from OUT/<stage>/last.pt with the run's OUT/config.json (then --set)",
+    )
+    again.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="train stages afresh even where OUT/<stage> holds an earlier run's checkpoints",
     )
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     parser.add_argument(
@@ -77,6 +83,13 @@ def run(args: argparse.Namespace) -> int:
     keep_saved = args.resume and args.config is None and saved.is_file()
     cfg = load_config(args.preset, saved if keep_saved else args.config, args.overrides)
     stages = STAGES if args.stage == "all" else (args.stage,)
+    if not (args.resume or args.overwrite):
+        for stage in stages:
+            if (args.out / stage / "last.pt").exists():
+                raise InputError(
+                    f"{args.out / stage} holds an earlier run: --resume continues it, "
+                    "--overwrite trains it afresh over it (or pick another --out)"
+                )
     ctx = init_distributed(args.device)
     if keep_saved and ctx.is_main:
         changes = f", changed by {len(args.overrides)} --set" if args.overrides else ""
