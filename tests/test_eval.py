@@ -177,9 +177,17 @@ def test_eval_command_end_to_end(dataset: Path, tmp_path: Path) -> None:
     argv = ["eval", "--data", str(dataset), "--split", "val", "--method", "copy"]
     argv += ["--grid", *map(str, GRID), "--out", str(out), "--vis", "1", "--batch-size", "2"]
     assert main(argv) == 0
+    # an --out that cannot be a folder fails at once, not after the evaluation
+    assert main([*argv[:-6], "--out", str(out / "results.json" / "x")]) == 2
     document = json.loads((out / "results.json").read_text())
     assert document["protocol"] == "occworld"
     assert (document["history"], document["future"]) == (4, 4)
+    assert document["source"] == {
+        "data": str(dataset),
+        "split": "val",
+        "info_file": str(OccWindows(dataset, "val", grid=GRID).info_file),
+        "checkpoint": None,
+    }
     # the same numbers from the metrics module run independently
     windows = OccWindows(dataset, "val", 4, 4, grid=GRID)
     metrics = OccupancyMetrics(horizons=4)

@@ -197,7 +197,13 @@ def _evaluate(
     device = None if args.device == "auto" else args.device
     methods = [build_method(name, str(checkpoint), device) for name in METHODS]
     results = evaluate(test, methods, "occworld", batch_size=2, keep_examples=args.pictures)
-    report.write_results(results, out)
+    source = {
+        "data": data,
+        "split": "test",
+        "info_file": windows.info_file,
+        "checkpoint": checkpoint,
+    }
+    report.write_results(results, out, source)
     (out / "results.md").write_text(report.markdown(results))
     if args.pictures:
         from fsfnet import viz

@@ -139,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.vis and not args.out:
         raise InputError("--vis needs --out DIR to write the pictures into")
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)  # a bad --out fails before the work
     data = open_data(args)
     results = evaluate(
         data,
@@ -151,7 +153,13 @@ def run(args: argparse.Namespace) -> int:
     )
     sys.stdout.write(markdown(results))
     if args.out:
-        json_path, csv_path = write_results(results, args.out)
+        source = {
+            "data": args.data,
+            "split": args.split,
+            "info_file": data.info_file,
+            "checkpoint": args.checkpoint,
+        }
+        json_path, csv_path = write_results(results, args.out, source)
         print(f"wrote {json_path} and {csv_path}")
         if args.vis:
             from fsfnet.viz import draw_examples

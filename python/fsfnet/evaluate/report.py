@@ -178,12 +178,21 @@ def csv_rows(results: Results) -> list[dict[str, Any]]:
     return [{**row, **setting} for row in rows]
 
 
-def write_results(results: Results, out_dir: str | Path) -> tuple[Path, Path]:
-    """Write ``results.json`` and ``results.csv`` into ``out_dir``; return their paths."""
+def write_results(
+    results: Results, out_dir: str | Path, source: dict[str, Any] | None = None
+) -> tuple[Path, Path]:
+    """Write ``results.json`` and ``results.csv`` into ``out_dir``; return their paths.
+
+    ``source`` (what was evaluated: data folder, split, info pickle, checkpoint) is stored in
+    ``results.json`` under ``"source"`` so that a result file says what it measured.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     json_path = out / "results.json"
-    json_path.write_text(json.dumps(_jsonable(results.to_dict()), indent=2) + "\n")
+    document = results.to_dict()
+    if source is not None:
+        document["source"] = {k: None if v is None else str(v) for k, v in source.items()}
+    json_path.write_text(json.dumps(_jsonable(document), indent=2) + "\n")
     csv_path = out / "results.csv"
     with csv_path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(CSV_FIELDS))
