@@ -7,7 +7,6 @@ it catches dtype clashes and precision loss before a GPU run does.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -18,13 +17,7 @@ from fsfnet.models.planning import PlanningConfig, PlanningHead
 from fsfnet.models.predictor import Predictor, PredictorConfig
 from fsfnet.models.quantizer import VectorQuantizer
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _half() -> torch.autocast:

@@ -23,14 +23,7 @@ GRID = (16, 16, 16)
 HISTORY, FUTURE = 4, 4
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    # Tiny tensors: on a shared 2-core machine, OpenMP's second thread costs far more in
-    # waiting than it saves (measured: 45 s against 0.5 s for the toy training below).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _copy_forecast(history: np.ndarray, steps: int = 4, **_: Any) -> np.ndarray:

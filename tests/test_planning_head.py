@@ -2,23 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 
 from fsfnet.errors import InputError
 from fsfnet.models.planning import PlanningConfig, PlanningHead, constant_velocity
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    # Tiny tensors: on a shared 2-core machine, OpenMP's second thread costs far more in
-    # waiting than it saves (measured: 45 s against 0.5 s for the toy training below).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _head(seed: int = 0) -> PlanningHead:
