@@ -19,7 +19,12 @@ from fsfnet.evaluate.report import markdown, planning_table
 from fsfnet.evaluate.runner import collate_numpy, evaluate
 from fsfnet.labels import FREE
 from fsfnet.metrics import OccupancyMetrics
-from fsfnet.planning_metrics import PlanningMetrics, constant_velocity, obstacle_map
+from fsfnet.planning_metrics import (
+    PlanningMetrics,
+    constant_velocity,
+    obstacle_map,
+    obstacles_in_reference_frame,
+)
 
 GRID = (32, 32, 8)
 VOXEL = 0.4
@@ -198,7 +203,7 @@ def test_eval_command_end_to_end(dataset: Path, tmp_path: Path) -> None:
         planning.update(
             constant_velocity(batch["history_traj"], 4),
             batch["future_traj"],
-            obstacle_map(batch["future"]),
+            obstacles_in_reference_frame(obstacle_map(batch["future"]), batch["ego_poses"]),
         )
     expected = metrics.compute()
     assert document["samples"] == len(windows) == 1

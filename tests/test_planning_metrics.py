@@ -16,6 +16,7 @@ from fsfnet.planning_metrics import (
     headings,
     l2_per_step,
     obstacle_map,
+    obstacles_in_reference_frame,
 )
 
 GRID = (64, 64)  # 25.6 m x 25.6 m at 0.4 m, ego at the centre
@@ -130,6 +131,28 @@ def test_obstacle_and_agent_box_maps() -> None:
     assert len(xs) == 10 and len(ys) == 2  # 4.08 m x 1 m at 0.4 m cells
     with pytest.raises(InputError, match="boxes"):
         boxes_map(np.zeros((2, 4)), GRID)
+
+
+def test_future_obstacles_are_seen_from_the_trajectory_frame() -> None:
+    from fsfnet.geometry import yaw_pose
+
+    # the ego drives along global y at 2 m per frame, its frame turned a quarter from the
+    # global one (its x axis is global y); a pole stands still at global (3, 2), 4 m ahead
+    # and 3 m to the right of the reference (last history) pose at global (0, -2)
+    poses = np.stack([yaw_pose(0.0, 2.0 * t - 2.0, np.pi / 2) for t in range(5)])[None]
+    pole_world = np.array([3.0, 2.0, 0.0, 1.0])
+    frames = np.zeros((1, 4, *GRID), bool)
+    for t in range(4):  # stored as Occ3D stores it: in each frame's own ego coordinates
+        x, y = (np.linalg.inv(poses[0, t + 1]) @ pole_world)[:2]
+        frames[(0, t, *_cell(x, y))] = True
+    seen = obstacles_in_reference_frame(frames, poses)
+    for t in range(4):  # the same reference-frame cell at every step
+        assert np.argwhere(seen[0, t]).tolist() == [list(_cell(4.0, -3.0))]
+    # a plan that steps onto the pole at step 2 collides there, and only there
+    plan = np.array([[[2.0, 0.0], [4.0, -3.0], [6.0, 0.0], [8.0, 0.0]]])
+    assert ego_collisions(plan, seen, rotate=False).tolist() == [[False, True, False, False]]
+    with pytest.raises(InputError, match="poses"):
+        obstacles_in_reference_frame(frames, poses[:, :4])
 
 
 def test_constant_velocity_baseline() -> None:

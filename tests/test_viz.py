@@ -6,6 +6,7 @@ from pathlib import Path
 
 import matplotlib.image
 import numpy as np
+import pytest
 
 from fsfnet.labels import FREE, PALETTE
 from fsfnet.viz import bev_image, class_legend, draw_forecast, draw_voxels, voxel_faces
@@ -63,3 +64,34 @@ def test_pictures_are_written(tmp_path: Path) -> None:
     assert image[..., :3].std() > 0.1  # not a blank canvas
     cube = draw_voxels({"a": frames[0]}, tmp_path / "v.png", crop=10)
     assert matplotlib.image.imread(cube)[..., :3].std() > 0.05
+
+
+def test_future_panels_draw_the_trajectory_in_their_own_frame(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import fsfnet.viz as viz
+    from fsfnet.geometry import trajectory_in_frame, yaw_pose
+
+    # a left turn: 2 history + 3 future poses, 3 m and 0.2 rad per frame
+    poses = np.stack([yaw_pose(3.0 * t, 0.4 * t * t, 0.2 * t) for t in range(5)])
+    true_traj = trajectory_in_frame(poses, 1)[2:]  # in the last history frame
+    drawn: list[tuple[dict, tuple[float, float]]] = []
+    real = viz.draw_bev
+
+    def record(ax, volume, voxel_size, trajs, title, start=(0.0, 0.0)):  # type: ignore[no-untyped-def]
+        drawn.append((dict(trajs), start))
+        real(ax, volume, voxel_size, trajs, title, start)
+
+    monkeypatch.setattr(viz, "draw_bev", record)
+    frames = np.full((3, 20, 20, 2), FREE, np.uint8)
+    draw_forecast(
+        frames[:2], frames, {}, tmp_path / "f.png", true_traj=true_traj, ego_poses=poses, zoom_m=0
+    )
+    future_panels = [(t, s) for t, s in drawn if "true" in t]
+    assert len(future_panels) == 3
+    for k, (trajs, start) in enumerate(future_panels):
+        seen_from_k = trajectory_in_frame(poses, 2 + k)
+        # the true trajectory ends on the panel's own ego, starting where the ego was planned
+        np.testing.assert_allclose(trajs["true"], seen_from_k[2 : 3 + k], atol=1e-5)
+        np.testing.assert_allclose(trajs["true"][-1], [0.0, 0.0], atol=1e-5)
+        np.testing.assert_allclose(start, seen_from_k[1], atol=1e-5)

@@ -9,7 +9,9 @@ The semantics follow the ST-P3 / UniAD / OccWorld planning metric
 
 - at each future step the ego box (1.85 m x 4.084 m, its centre 0.5 m ahead of the
   trajectory point) is placed on the predicted trajectory and tested against that step's
-  BEV obstacle map (cells whose centre lies inside the box);
+  BEV obstacle map (cells whose centre lies inside the box), the map seen from the same
+  frame as the trajectory (:func:`obstacles_in_reference_frame`; ST-P3 warps its future
+  labels to the present frame the same way);
 - a step at which the box on the *ground-truth* trajectory already collides is not counted
   (the map is wrong there), but the sample stays in the denominator, as in the reference;
 - "L2 at 1 s" and "collision at 1 s" average the per-step values over the steps up to 1 s
@@ -112,6 +114,41 @@ def obstacle_map(volume: np.ndarray, classes: tuple[int, ...] = OBSTACLE_CLASSES
     lookup = np.zeros(256, dtype=bool)
     lookup[list(classes)] = True
     return lookup[np.asarray(to_numpy(volume))].any(axis=-1)
+
+
+def obstacles_in_reference_frame(
+    obstacles: np.ndarray, poses: np.ndarray, voxel_size: float = VOXEL_SIZE
+) -> np.ndarray:
+    """Future obstacle maps, each in its own frame's ego coordinates (as Occ3D stores them),
+    seen from the reference frame the trajectories live in (nearest cell; cells coming
+    from outside a map are free).
+
+    ``obstacles`` bool ``(B, F, X, Y)``; ``poses`` ``(B, T, 4, 4)`` ego-to-global of the
+    whole window, whose last ``F`` are the future frames and the one before them the
+    reference. Returns bool ``(B, F, X, Y)``.
+    """
+    from fsfnet import bevflow
+    from fsfnet.geometry import homography_from_motion
+
+    obstacles = np.asarray(to_numpy(obstacles), dtype=bool)
+    poses = np.asarray(to_numpy(poses), dtype=np.float64)
+    b, f, x, y = obstacles.shape if obstacles.ndim == 4 else (0, 0, 0, 0)
+    if obstacles.ndim != 4 or poses.ndim != 4 or poses.shape[0] != b or poses.shape[1] <= f:
+        raise InputError(
+            f"obstacles (B, F, X, Y) and poses (B, T > F, 4, 4) must agree, got "
+            f"{obstacles.shape} and {poses.shape}"
+        )
+    free = bevflow.FREE
+    # (B, F, X, Y, 1) labels: 0 an obstacle, free elsewhere, so that bevflow.warp moves them
+    labels = np.where(obstacles, 0, free).astype(np.uint8)[..., None]
+    out = np.empty_like(obstacles)
+    reference = poses[:, -f - 1]
+    for i in range(b):
+        for t in range(f):
+            to_reference = np.linalg.inv(reference[i]) @ poses[i, t - f]  # frame t -> ref
+            h = homography_from_motion(to_reference, (x, y), voxel_size)
+            out[i, t] = bevflow.warp(labels[i, t], h)[..., 0] != free
+    return out
 
 
 def boxes_map(

@@ -56,8 +56,10 @@ def draw_bev(
     voxel_size: float = VOXEL_SIZE,
     trajs: Mapping[str, np.ndarray] | None = None,
     title: str = "",
+    start: tuple[float, float] = (0.0, 0.0),
 ) -> None:
-    """One BEV panel on ``ax``; ``trajs`` maps a legend label to an ``(F, 2)`` trajectory."""
+    """One BEV panel on ``ax``; ``trajs`` maps a legend label to an ``(F, 2)`` trajectory,
+    each drawn from ``start`` (where the ego stood when it was planned)."""
     extent = _extent(volume.shape, voxel_size)
     ax.imshow(bev_image(volume), extent=extent, interpolation="nearest")
     ax.add_patch(
@@ -71,7 +73,7 @@ def draw_bev(
         )
     )
     for index, (label, traj) in enumerate((trajs or {}).items()):
-        points = np.vstack([[0.0, 0.0], np.asarray(traj, dtype=np.float64)])
+        points = np.vstack([start, np.asarray(traj, dtype=np.float64)])
         color = TRUE_COLOR if index == 0 else PRED_COLOR
         style = "-" if index == 0 else "--"
         outline = [patheffects.withStroke(linewidth=3.2, foreground="black")] if index else []
@@ -117,13 +119,17 @@ def draw_forecast(
     voxel_size: float = VOXEL_SIZE,
     title: str = "",
     zoom_m: float = 12.0,
+    ego_poses: np.ndarray | None = None,
 ) -> Path:
     """History | ground-truth future | each method's forecast, one row each, in BEV.
 
     ``history (H, X, Y, Z)``, ``future (F, X, Y, Z)``, ``predictions`` method -> ``(F, ...)``;
-    trajectories ``(F, 2)`` in metres. With a true trajectory, a last column repeats the
-    last frame zoomed to ``zoom_m`` metres around the ego so the trajectories read.
-    Writes a PNG and returns its path.
+    trajectories ``(F, 2)`` in metres in the ego frame of the last history frame. Each
+    future panel is a frame in its own ego coordinates: with ``ego_poses (H + F, 4, 4)`` the
+    trajectories are drawn in that panel's frame (the ego box then sits on the true
+    trajectory's point of that step), else as given. With a true trajectory, a last column
+    repeats the last frame zoomed to ``zoom_m`` metres around the ego so the trajectories
+    read. Writes a PNG and returns its path.
     """
     rows = [("History", list(history), [f"t{k - len(history) + 1}" for k in range(len(history))])]
     rows.append(("Ground truth", list(future), [f"Next-{k + 1}" for k in range(len(future))]))
@@ -151,8 +157,14 @@ def draw_forecast(
                 trajs["true"] = np.asarray(true_traj)[: k + 1]
             if r > 1 and pred_trajs and name in pred_trajs:
                 trajs["predicted"] = np.asarray(pred_trajs[name])[: k + 1]
+            start = (0.0, 0.0)
+            if ego_poses is not None and r > 0:  # into the panel's frame, future frame k
+                frame = (len(history) - 1, len(history) + k)
+                trajs = {n: _in_frame(t, ego_poses, *frame) for n, t in trajs.items()}
+                x0, y0 = _in_frame(np.zeros((1, 2)), ego_poses, *frame)[0]
+                start = (float(x0), float(y0))
             label = f"{titles[k]}, ±{zoom_m:g} m" if last else titles[k]
-            draw_bev(ax, frames[k], voxel_size, trajs, label)
+            draw_bev(ax, frames[k], voxel_size, trajs, label, start)
             if last:
                 ax.set_xlim(zoom_m, -zoom_m)
                 ax.set_ylim(-zoom_m, zoom_m)
@@ -183,6 +195,15 @@ def draw_forecast(
         fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0, 1 - 1.8 / (size * cols + 1.9), 1))
     return _save(fig, path)
+
+
+def _in_frame(traj: np.ndarray, poses: np.ndarray, reference: int, target: int) -> np.ndarray:
+    """``traj (n, 2)`` from the ego coordinates of frame ``reference`` into those of frame
+    ``target``, with ``poses (T, 4, 4)`` ego-to-global."""
+    poses = np.asarray(poses, dtype=np.float64)
+    motion = np.linalg.inv(poses[target]) @ poses[reference]  # reference -> target
+    points = np.asarray(traj, dtype=np.float64)
+    return points @ motion[:2, :2].T + motion[:2, 3]
 
 
 # Unit-cube faces: (neighbour offset, four corner offsets, shade); the bottom is never seen.
@@ -295,6 +316,7 @@ def draw_examples(
                 pred_trajs=trajs,
                 voxel_size=voxel_size,
                 title=title,
+                ego_poses=sample.get("ego_poses"),
             )
         )
         if i < voxels:

@@ -22,6 +22,7 @@ from fsfnet.planning_metrics import (
     boxes_map,
     constant_velocity,
     obstacle_map,
+    obstacles_in_reference_frame,
 )
 
 BASELINE_PLANNER = "constant-velocity"
@@ -156,8 +157,12 @@ def evaluate(
 
 
 def _obstacles(batch: dict[str, Any]) -> np.ndarray:
-    """Ground-truth BEV obstacle map per future frame, with agent boxes where given."""
+    """Ground-truth BEV obstacle map per future frame in the frame of the trajectories (the
+    last history frame; each future frame as stored when the batch has no ``ego_poses``),
+    with agent boxes, given in that frame, where the batch has them."""
     obstacles = obstacle_map(batch["future"])
+    if "ego_poses" in batch:
+        obstacles = obstacles_in_reference_frame(obstacles, batch["ego_poses"])
     if BOXES_KEY in batch:
         obstacles |= boxes_map(batch[BOXES_KEY], obstacles.shape[-2:])
     return obstacles
