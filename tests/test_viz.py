@@ -95,3 +95,22 @@ def test_future_panels_draw_the_trajectory_in_their_own_frame(
         np.testing.assert_allclose(trajs["true"], seen_from_k[2 : 3 + k], atol=1e-5)
         np.testing.assert_allclose(trajs["true"][-1], [0.0, 0.0], atol=1e-5)
         np.testing.assert_allclose(start, seen_from_k[1], atol=1e-5)
+
+
+def test_bad_frames_are_named_and_leave_no_figure_open(tmp_path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from fsfnet.errors import InputError
+
+    frames = np.full((2, 6, 5, 3), FREE, np.uint8)
+    bad = frames.copy()
+    bad[0, 0, 0, 0] = 200
+    open_before = plt.get_fignums()
+    with pytest.raises(InputError, match=r"predictions\['copy'\] must be \(T, X, Y, Z\)"):
+        draw_forecast(frames, frames, {"copy": bad}, tmp_path / "f.png")
+    with pytest.raises(InputError, match="future"):
+        draw_forecast(frames, frames[0], {}, tmp_path / "f.png")
+    with pytest.raises(InputError, match=r"volumes\['x'\]"):
+        draw_voxels({"x": bad[0]}, tmp_path / "v.png")
+    assert plt.get_fignums() == open_before
+    assert not list(tmp_path.iterdir())

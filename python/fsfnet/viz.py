@@ -23,6 +23,7 @@ from matplotlib.axes import Axes
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
+from fsfnet.errors import InputError
 from fsfnet.labels import CLASS_NAMES, FREE, PALETTE, VOXEL_SIZE
 from fsfnet.metrics import bev_labels
 from fsfnet.planning_metrics import EGO_LENGTH_M, EGO_WIDTH_M
@@ -41,8 +42,19 @@ def palette_rgb() -> np.ndarray:
 
 def bev_image(volume: np.ndarray) -> np.ndarray:
     """RGB picture ``(X, Y, 3)`` of a frame ``(X, Y, Z)``, already turned for display."""
-    labels = bev_labels(np.asarray(volume))
+    volume = _checked_frames(volume, "a frame", 3)
+    labels = bev_labels(volume)
     return palette_rgb()[labels][::-1, ::-1]  # rows: x decreasing; columns: y decreasing
+
+
+def _checked_frames(frames: Any, name: str, ndim: int = 4) -> np.ndarray:
+    """``frames`` as an array of ``ndim`` axes of labels 0..17, else an :class:`InputError`
+    (checked before a figure is opened, so that a bad input leaves none behind)."""
+    frames = np.asarray(frames)
+    if frames.ndim != ndim or frames.size == 0 or not 0 <= frames.min() <= frames.max() <= FREE:
+        axes = "(X, Y, Z)" if ndim == 3 else "(T, X, Y, Z)"
+        raise InputError(f"{name} must be {axes} labels 0..{FREE}, got shape {frames.shape}")
+    return frames
 
 
 def _extent(shape: tuple[int, ...], voxel_size: float) -> tuple[float, float, float, float]:
@@ -131,6 +143,8 @@ def draw_forecast(
     repeats the last frame zoomed to ``zoom_m`` metres around the ego so the trajectories
     read. Writes a PNG and returns its path.
     """
+    history, future = _checked_frames(history, "history"), _checked_frames(future, "future")
+    predictions = {n: _checked_frames(v, f"predictions[{n!r}]") for n, v in predictions.items()}
     rows = [("History", list(history), [f"t{k - len(history) + 1}" for k in range(len(history))])]
     rows.append(("Ground truth", list(future), [f"Next-{k + 1}" for k in range(len(future))]))
     rows += [
@@ -245,6 +259,7 @@ def draw_voxels(
     cells; heights are exaggerated ``height_scale`` times so thin ground layers read."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped]
 
+    volumes = {n: _checked_frames(v, f"volumes[{n!r}]", 3) for n, v in volumes.items()}
     count = len(volumes)
     fig = plt.figure(figsize=(4.8 * count, 4.6))
     for index, (name, volume) in enumerate(volumes.items()):
