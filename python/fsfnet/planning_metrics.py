@@ -128,7 +128,7 @@ def obstacles_in_reference_frame(
     reference. Returns bool ``(B, F, X, Y)``.
     """
     from fsfnet import bevflow
-    from fsfnet.geometry import homography_from_motion
+    from fsfnet.geometry import homography_from_motion, relative_motion
 
     obstacles = np.asarray(to_numpy(obstacles), dtype=bool)
     poses = np.asarray(to_numpy(poses), dtype=np.float64)
@@ -145,7 +145,7 @@ def obstacles_in_reference_frame(
     reference = poses[:, -f - 1]
     for i in range(b):
         for t in range(f):
-            to_reference = np.linalg.inv(reference[i]) @ poses[i, t - f]  # frame t -> ref
+            to_reference = relative_motion(poses[i, t - f], reference[i])  # frame t -> ref
             h = homography_from_motion(to_reference, (x, y), voxel_size)
             out[i, t] = bevflow.warp(labels[i, t], h)[..., 0] != free
     return out

@@ -24,6 +24,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
 from fsfnet.errors import InputError
+from fsfnet.geometry import relative_motion
 from fsfnet.labels import CLASS_NAMES, FREE, PALETTE, VOXEL_SIZE
 from fsfnet.metrics import bev_labels
 from fsfnet.planning_metrics import EGO_LENGTH_M, EGO_WIDTH_M
@@ -215,7 +216,7 @@ def _in_frame(traj: np.ndarray, poses: np.ndarray, reference: int, target: int) 
     """``traj (n, 2)`` from the ego coordinates of frame ``reference`` into those of frame
     ``target``, with ``poses (T, 4, 4)`` ego-to-global."""
     poses = np.asarray(poses, dtype=np.float64)
-    motion = np.linalg.inv(poses[target]) @ poses[reference]  # reference -> target
+    motion = relative_motion(poses[reference], poses[target])
     points = np.asarray(traj, dtype=np.float64)
     return points @ motion[:2, :2].T + motion[:2, 3]
 
