@@ -190,7 +190,15 @@ def main() -> None:
     if args.predictor_s <= 0:
         return
 
-    pred_cfg = dataclasses.replace(pred_cfg, num_codes=tok_cfg.num_codes, code_dim=tok_cfg.code_dim)
+    # the paper's form of the predictor (raw history codes, code loss only): the demo's
+    # ego-aligned predictor and voxel loss train in `fsfnet demo` and bench_train.py
+    pred_cfg = dataclasses.replace(
+        pred_cfg,
+        num_codes=tok_cfg.num_codes,
+        code_dim=tok_cfg.code_dim,
+        ego_align=False,
+        voxel_loss=0.0,
+    )
     predictor = Predictor(pred_cfg)
     predictor.init_embeddings(tokenizer.quantizer.codebook.detach())
     with torch.no_grad():

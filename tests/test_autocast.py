@@ -24,13 +24,17 @@ def _half() -> torch.autocast:
     return torch.autocast("cpu", dtype=torch.bfloat16)
 
 
-def test_predictor_trains_under_autocast() -> None:
+@pytest.mark.parametrize("aligned", [False, True])
+def test_predictor_trains_under_autocast(aligned: bool) -> None:
     torch.manual_seed(0)
-    cfg = dataclasses.replace(PredictorConfig.tiny(), num_codes=64, code_dim=16)
+    cfg = dataclasses.replace(PredictorConfig.tiny(), num_codes=64, code_dim=16, ego_align=aligned)
     predictor = Predictor(cfg)
-    history = torch.randint(0, 64, (1, 4, 8, 8))
+    shape = (1, 4, 4, 8, 8) if aligned else (1, 4, 8, 8)
+    history = torch.randint(0, 64, shape)
+    covered = torch.rand(shape) if aligned else None
+    target = (history[:, :, -1] if aligned else history).roll(1, dims=-1)
     with _half():
-        logits, losses = predictor(history, history.roll(1, dims=3))
+        logits, losses = predictor(history, target, covered)
     assert logits.dtype == torch.float32
     losses["loss"].backward()
     assert all(p.grad is not None for p in predictor.parameters() if p.requires_grad)

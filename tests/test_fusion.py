@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -220,3 +222,20 @@ def test_bad_inputs_are_refused() -> None:
         fusion(bev, probs, target[..., :3, :])
     with pytest.raises(InputError, match="channels"):
         QualityFusion(FusionConfig(channels=(8, 16)))
+
+
+def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
+    torch.manual_seed(3)
+    fusion = QualityFusion(FusionConfig.tiny())
+    fusion.cfg = dataclasses.replace(FusionConfig.tiny(), vq_input=False)
+    with torch.no_grad():
+        torch.nn.init.normal_(fusion.head.weight, std=0.1)  # a trained-looking head
+    bev, probs, _ = _inputs()
+    _, other, _ = _inputs(seed=1)
+    with torch.no_grad():
+        a = fusion(bev, probs)[0].logits
+        b = fusion(bev, other)[0].logits
+    torch.testing.assert_close(a, b)
+    fusion.cfg = FusionConfig.tiny()  # with VQ-Mamba's input, the same weights differ
+    with torch.no_grad():
+        assert not torch.allclose(fusion(bev, probs)[0].logits, fusion(bev, other)[0].logits)

@@ -13,7 +13,8 @@ from fsfnet.models.tokenizer import TokenizerConfig
 
 
 def _small(**changes: object) -> PredictorConfig:
-    fields: dict[str, object] = {"num_codes": 64, "code_dim": 16, **changes}
+    """The tiny predictor at 64 codes, in the paper's form unless ``ego_align=True``."""
+    fields: dict[str, object] = {"num_codes": 64, "code_dim": 16, "ego_align": False, **changes}
     return dataclasses.replace(PredictorConfig.tiny(), **fields)
 
 
@@ -82,8 +83,10 @@ def test_vq_mamba_targets_and_forecast_probs() -> None:
     torch.testing.assert_close(model.predictor.embed.weight, model.tokenizer.quantizer.codebook)
     frames = torch.randint(0, 18, (1, 8, 16, 16, 8))
     history, future = frames[:, :4], frames[:, 4:]
-    history_codes, future_codes = model.target_codes(history, future)
+    inputs, future_codes = model.target_codes(history, future)
+    history_codes = inputs["history_codes"]
     assert torch.equal(history_codes, model.tokenizer.encode(history))  # causal temporal Mamba
+    assert torch.equal(model.history_inputs(history)["history_codes"], history_codes)
     assert torch.equal(future_codes, model.tokenizer.encode(frames)[:, 4:])
     logits, losses = model(history, future)
     assert logits.shape == (1, 4, 64, 4, 4) and "loss" in losses
@@ -109,3 +112,58 @@ def test_copy_prior_starts_at_copying_the_last_codes_and_learns() -> None:
     assert grad is not None and grad.shape == (4,)
     # the last frame is the target of future frame 3 only: only its bonus should grow
     assert grad[3] < 0 and (grad[:3] > 0).all()
+
+
+def _tokenizer_cfg() -> TokenizerConfig:
+    return dataclasses.replace(
+        TokenizerConfig.tiny(), num_codes=64, code_dim=16, dead_threshold=0.0
+    )
+
+
+def test_aligned_predictor_predicts_each_future_frame_from_its_own_view() -> None:
+    torch.manual_seed(7)
+    predictor = Predictor(_small(ego_align=True, copy_prior=8.0))
+    codes = torch.randint(0, 64, (2, 4, 4, 8, 8))  # (b, f, t, h, w)
+    covered = torch.rand(2, 4, 4, 8, 8)
+    # the copy bonus starts at the last frame seen from each future frame
+    assert torch.equal(predictor.predict(codes, covered), codes[:, :, -1])
+    target = codes[:, :, -1].roll(1, dims=3)
+    logits, losses = predictor(codes, target, covered)
+    assert logits.shape == (2, 4, 64, 8, 8)
+    assert float(losses["repeat_accuracy"]) == float((codes[:, :, -1] == target).float().mean())
+    losses["loss"].backward()
+    assert predictor.horizon_embed is not None and predictor.horizon_embed.weight.grad is not None
+    # future frame 0 is predicted from its own view only
+    other = codes.clone()
+    other[:, 1:] = torch.randint(0, 64, other[:, 1:].shape)
+    with torch.no_grad():
+        first = predictor(codes, covered=covered)[0][:, 0]
+        again = predictor(other, covered=covered)[0][:, 0]
+    torch.testing.assert_close(first, again)
+    with pytest.raises(InputError, match="covered"):
+        predictor(codes)
+    with pytest.raises(InputError, match="ego_align"):
+        predictor(codes[:, 0], covered=covered[:, 0])
+
+
+def test_aligned_vq_mamba_targets_are_the_codes_it_forecasts_from() -> None:
+    from test_ego_align import _constant_drive
+
+    torch.manual_seed(8)
+    frames = torch.from_numpy(_constant_drive(0, 0.05).astype("int64"))[None]
+    frames = frames[:, :, 8:56, 8:56]  # (1, 7, 48, 48, 16)
+    history, future = frames[:, :4], frames[:, 4:7]
+    model = VQMamba(_tokenizer_cfg(), _small(ego_align=True, future=3)).eval()
+    inputs, future_codes = model.target_codes(history, future)
+    assert inputs["history_codes"].shape == (1, 3, 4, 12, 12)
+    assert inputs["covered"].shape == (1, 3, 4, 12, 12)
+    assert 0.0 <= float(inputs["covered"].min()) and float(inputs["covered"].max()) == 1.0
+    # causal temporal Mamba: the history's codes do not depend on the target frame
+    alone = model.history_inputs(history)
+    assert torch.equal(alone["history_codes"], inputs["history_codes"])
+    torch.testing.assert_close(alone["covered"], inputs["covered"])
+    aligned, _ = model.aligned(history)
+    expected = model.tokenizer.encode(torch.cat([aligned[:, 2], future[:, 2:3]], 1))[:, -1]
+    assert torch.equal(future_codes[:, 2], expected)
+    probs = model.forecast_probs(history)
+    assert probs.shape == (1, 3, 18, 48, 48, 16)

@@ -143,6 +143,32 @@ def test_fusion_tables_learn_at_their_own_rate() -> None:
     assert sorted(grouped) == sorted(trained)  # every trained parameter, once
 
 
+def test_fusion_and_planning_clip_their_gradients_apart(tmp_path: Path) -> None:
+    from fsfnet.train.distributed import init_distributed
+    from fsfnet.train.stages import FusionStage
+    from fsfnet.train.trainer import MetricsLog, Trainer
+
+    model = FSFNet(_config())
+    stage = FusionStage(model, torch.device("cpu"))
+    fusion, planning = stage.clip_sets()
+    assert {id(p) for p in fusion} == {id(p) for p in model.fusion.parameters()}
+    assert {id(p) for p in planning} == {id(p) for p in model.planning.parameters()}
+    # a planning gradient 100x the fusion's leaves the fusion's gradient as it was
+    for p in fusion:
+        p.grad = torch.full_like(p, 1e-4)
+    for p in planning:
+        p.grad = torch.full_like(p, 1.0)
+    before = [p.grad.clone() for p in fusion]
+    cfg = _config()
+    trainer = Trainer(
+        stage, model, cfg.to_dict(), cfg.train, init_distributed("cpu"), tmp_path, MetricsLog(None)
+    )
+    trainer._clip_gradients()
+    assert all(torch.equal(p.grad, b) for p, b in zip(fusion, before, strict=True))
+    norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in planning]))
+    assert float(norm) == pytest.approx(cfg.train.grad_clip, rel=1e-4)
+
+
 def test_checkpoint_round_trip_gives_identical_outputs(
     trained: Path, dataset: Path, tmp_path: Path
 ) -> None:

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from fsfnet.config import FSFNetConfig
     from fsfnet.data.occ3d import OccWindows
+    from fsfnet.evaluate.methods import Method
     from fsfnet.evaluate.runner import Results
     from fsfnet.train.trainer import FitResult
 
@@ -25,7 +26,7 @@ METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
 # Share of the training budget per stage (the rest of --minutes goes to data and evaluation).
 # The tokenizer gets the largest share (VQ-Mamba is only as good as its codes); the fusion
 # starts at the BEV-flow forecast and needs its ~100 steps to learn where to correct it.
-STAGE_SHARES = {"tokenizer": 0.45, "predictor": 0.20, "fusion": 0.35}
+STAGE_SHARES = {"tokenizer": 0.40, "predictor": 0.25, "fusion": 0.35}
 TRAIN_SHARE = 0.9  # data (~10 s) and the evaluation (~15 s) take the rest
 # A 64 x 64 crop of the 200 x 200 Occ3D grid: small enough to train the three stages on two
 # CPU cores in minutes (the models work on any grid divisible by 4).
@@ -61,6 +62,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         help="CPU threads of torch (default 1: on a busy 2-core machine one thread trained "
         "10-15x more steps in the same time than two, which wait for each other)",
+    )
+    parser.add_argument(
+        "--ablation",
+        action="store_true",
+        help="also train the no-vq fusion (VQ-Mamba's input held constant) for as long as the "
+        "main fusion, after it, and report it beside FSF-Net (adds that time to the demo)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pictures", type=int, default=2, help="samples to draw")
@@ -104,7 +111,12 @@ def run(args: argparse.Namespace) -> int:
     assert checkpoint is not None
     print(validation_summary(checkpoint))
 
-    results = _evaluate(cfg, data, out, checkpoint, args)
+    ablation = None
+    if args.ablation:
+        seconds = STAGE_SHARES["fusion"] * _train_seconds(budget, budget)
+        ablation = _train_no_vq(cfg, data, out / "train", args.device, seconds)
+        print(f"no-vq fusion trained ({time.perf_counter() - started:.0f} s); model: {ablation}")
+    results = _evaluate(cfg, data, out, checkpoint, args, ablation)
     print(
         f"\n4D occupancy forecasting on {results.samples} windows of the held-out test scenes "
         f"({results.protocol} protocol: IoU / mIoU in %, mIoU over classes 0..16, "
@@ -173,7 +185,7 @@ def _train(
     from fsfnet.train.distributed import init_distributed
     from fsfnet.train.stages import StageRun, run_stages
 
-    train_s = max(1.0, min(left_s - 0.08 * budget_s, TRAIN_SHARE * budget_s))
+    train_s = _train_seconds(left_s, budget_s)
     limits = {stage: share * train_s for stage, share in STAGE_SHARES.items()}
     ctx = init_distributed(device)
     print(
@@ -184,18 +196,50 @@ def _train(
     return run_stages(cfg, StageRun(data, out, time_limits=limits), ctx)
 
 
+def _train_seconds(left_s: float, budget_s: float) -> float:
+    return max(1.0, min(left_s - 0.08 * budget_s, TRAIN_SHARE * budget_s))
+
+
+def _train_no_vq(cfg: FSFNetConfig, data: Path, out: Path, device: str, seconds: float) -> Path:
+    """The no-vq ablation: the fusion stage again, from the same predictor checkpoint, with
+    VQ-Mamba's input held constant; into ``out/no-vq/fusion``. Returns its best checkpoint."""
+    import dataclasses
+
+    from fsfnet.train.distributed import init_distributed
+    from fsfnet.train.stages import StageRun, run_stages
+
+    no_vq = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, vq_input=False))
+    run = StageRun(
+        data,
+        out / "no-vq",
+        stages=("fusion",),
+        time_limits={"fusion": seconds},
+        start=out / "predictor" / "best.pt",
+    )
+    best = run_stages(no_vq, run, init_distributed(device))["fusion"].best
+    assert best is not None
+    return best
+
+
 def _evaluate(
-    cfg: FSFNetConfig, data: Path, out: Path, checkpoint: Path, args: argparse.Namespace
+    cfg: FSFNetConfig,
+    data: Path,
+    out: Path,
+    checkpoint: Path,
+    args: argparse.Namespace,
+    ablation: Path | None = None,
 ) -> Results:
     from fsfnet.data.occ3d import OccWindows
     from fsfnet.evaluate import report
-    from fsfnet.evaluate.methods import build_method
+    from fsfnet.evaluate.methods import Renamed, build_method
     from fsfnet.evaluate.runner import evaluate
 
     windows = OccWindows(data, "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
     test = EveryOther(windows)
     device = None if args.device == "auto" else args.device
-    methods = [build_method(name, str(checkpoint), device) for name in METHODS]
+    methods: list[Method] = [build_method(name, str(checkpoint), device) for name in METHODS]
+    if ablation is not None:
+        methods.append(Renamed("no-vq", build_method("fsfnet", str(ablation), device)))
     results = evaluate(test, methods, "occworld", batch_size=2, keep_examples=args.pictures)
     source = {
         "data": data,

@@ -22,6 +22,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "vq-mamba": "VQ-Mamba",
     "fsfnet": "FSF-Net",
     "no-fusion": "w/o Quality-Fusion",
+    "no-vq": "FSF-Net w/o VQ-Mamba",
     "constant-velocity": "Constant velocity",
 }
 
@@ -97,6 +98,17 @@ class BEVFlow:
             kwargs["ego_motion"] = np.asarray(batch["rel_motion"], dtype=np.float64)[:, h - 1 :]
         labels = bevflow.forecast(history, steps=steps, **kwargs)  # type: ignore[attr-defined]
         return Prediction(labels=np.asarray(labels, dtype=np.uint8))
+
+
+@dataclass
+class Renamed:
+    """A method reported under another name, e.g. FSF-Net of an ablation's checkpoint."""
+
+    name: str
+    method: Method
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        return self.method.predict(batch)
 
 
 def build_method(

@@ -84,6 +84,13 @@ class FSFNet(nn.Module):
             )
         return probs
 
+    def constant_vq_forecast(self, history: Tensor) -> Tensor:
+        """What the ``no-vq`` fusion (``fusion.vq_input=False``) reads in place of VQ-Mamba's
+        forecast: uniform probabilities (B, F, 18, X, Y, Z), the same everywhere."""
+        b, _, x, y, z = history.shape
+        shape = (b, self.cfg.data.future, NUM_LABELS, x, y, z)
+        return torch.full(shape, 1.0 / NUM_LABELS, device=history.device)
+
     def bev_forecast(self, history: np.ndarray, ego_motion: Any = None) -> np.ndarray:
         """BEV flow: uint8 (B, H, X, Y, Z) -> uint8 (B, F, X, Y, Z), F = ``cfg.data.future``.
 
@@ -172,7 +179,11 @@ class FSFNet(nn.Module):
             traj = None
             if variant == "bevflow":
                 return self.bev_forecast(history, ego_motion), None
-            probs = self.vq_forecast(torch.from_numpy(history).to(device))
+            frames = torch.from_numpy(history).to(device)
+            if variant == "fsfnet" and not self.cfg.fusion.vq_input:
+                probs = self.constant_vq_forecast(frames)  # the no-vq ablation reads no VQ
+            else:
+                probs = self.vq_forecast(frames)
             if variant == "vq-mamba":
                 return _to_labels(probs.argmax(dim=2)), None
             bev = self.bev_forecast(history, ego_motion)

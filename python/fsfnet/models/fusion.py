@@ -58,6 +58,10 @@ class FusionConfig:
     lovasz_weight: float = 1.0  # lambda of Eq. 12 (OccWorld weighs Lovasz 1 : CE 1)
     lovasz_voxels: int | None = None  # Lovasz on this many random voxels (None: all; sorting
     # 18 x 2.56 M voxels per sample is most of the loss's cost on a CPU)
+    # False: the "no-vq" ablation, the fusion trained and run with VQ-Mamba's forecast
+    # replaced by a constant (uniform) one, so a table can show what VQ-Mamba brings beyond a
+    # U-Net that refines the BEV flow.
+    vq_input: bool = True
 
     @classmethod
     def paper(cls) -> FusionConfig:
@@ -263,6 +267,8 @@ class QualityFusion(nn.Module):
         voxels (e.g. ``mask_camera`` for the Occ3D protocol).
         """
         self._check(bev_labels, vq_probs, target)
+        if not self.cfg.vq_input:
+            vq_probs = torch.full_like(vq_probs, 1.0 / NUM_LABELS)
         if mask is not None and (target is None or mask.shape != target.shape):
             raise InputError("mask needs a target and must have the target's shape")
         b, f, c, x, y, z = vq_probs.shape

@@ -43,6 +43,19 @@ class PredictorConfig:
     # at each position: > 0 starts the predictor near "copy the last codes" (log K: p = 0.5),
     # so training learns the changes. 0 starts it uniform (the bonus still learns).
     copy_prior: float = 0.0
+    # Beyond the paper (models/ego_align.py): each future frame is predicted from the history
+    # warped into that frame by the BEV-flow ego motion (its codes and the share of each
+    # token the warp covers), one future frame per pass; the copy bonus then starts from the
+    # warped last frame, i.e. the tokenized BEV-flow forecast. False: the paper's form, every
+    # future frame at once from the history codes as they were recorded.
+    ego_align: bool = False
+    # Beyond the paper: weight of a voxel-level loss added to the code cross-entropy, the
+    # cross-entropy of the future labels against the frozen decoder's output for the
+    # expected code embedding (the softmax over codes times the codebook). A code that
+    # decodes to the right voxels then counts as right, whichever index the codebook gave
+    # it. Decoded on a random window of ``voxel_crop`` x ``voxel_crop`` tokens. 0: off.
+    voxel_loss: float = 0.0
+    voxel_crop: int = 8
     scan_method: str = "auto"
 
     @classmethod
@@ -58,6 +71,8 @@ class PredictorConfig:
             orders=("row", "col_reverse"),
             d_state=8,
             copy_prior=6.0,
+            ego_align=True,
+            voxel_loss=1.0,
         )
 
 
@@ -76,7 +91,11 @@ class Predictor(nn.Module):
             ResidualMamba(cfg.code_dim, **mamba_kwargs) if cfg.temporal_mamba else nn.Identity()
         )
         ch = cfg.channels
-        self.stem = nn.Conv2d(cfg.history * cfg.code_dim, ch[0], 1)
+        aligned = cfg.ego_align
+        stem_in = cfg.history * (cfg.code_dim + 1) if aligned else cfg.history * cfg.code_dim
+        self.stem = nn.Conv2d(stem_in, ch[0], 1)
+        # aligned: one future frame per pass, told which one by an embedding
+        self.horizon_embed = nn.Embedding(cfg.future, ch[0]) if aligned else None
         self.down_blocks = nn.ModuleList(
             nn.Sequential(*[Mamba2D(c, cfg.orders, **mamba_kwargs) for _ in range(cfg.blocks)])
             for c in ch
@@ -92,7 +111,7 @@ class Predictor(nn.Module):
             for c in ch[:-1]
         )
         self.head_norm = nn.GroupNorm(1, ch[0])
-        self.head = nn.Conv2d(ch[0], cfg.future * cfg.num_codes, 1)
+        self.head = nn.Conv2d(ch[0], (1 if aligned else cfg.future) * cfg.num_codes, 1)
         self.copy_logit = nn.Parameter(torch.full((cfg.future,), float(cfg.copy_prior)))
 
     def init_embeddings(self, codebook: Tensor) -> None:
@@ -105,16 +124,40 @@ class Predictor(nn.Module):
             self.embed.weight.copy_(codebook)
 
     def forward(
-        self, history_codes: Tensor, future_codes: Tensor | None = None
+        self,
+        history_codes: Tensor,
+        future_codes: Tensor | None = None,
+        covered: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Logits ``(b, F, K, h, w)``; with ``future_codes (b, F, h, w)`` the losses
-        ``"loss"`` (= ``"ce"``, cross-entropy) and ``"accuracy"`` (code accuracy, a log)."""
-        self._check_codes(history_codes, self.cfg.history, "history_codes")
-        batch, steps, h, w = history_codes.shape
-        emb = self.embed(history_codes)  # (b, t, h, w, e)
-        seqs = emb.permute(0, 2, 3, 1, 4).reshape(batch * h * w, steps, -1)  # (b h w, t, e)
-        seqs = self.temporal(seqs).reshape(batch, h, w, steps * self.cfg.code_dim)
-        x = self.stem(seqs.permute(0, 3, 1, 2))  # (b, c0, h, w)
+        ``"loss"`` (= ``"ce"``, cross-entropy), ``"accuracy"`` (code accuracy) and
+        ``"repeat_accuracy"`` (the accuracy of repeating the last history frame's codes).
+
+        Paper form: ``history_codes (b, H, h, w)``. With ``cfg.ego_align``: the codes of the
+        history seen from each future frame, ``(b, F, H, h, w)``, and ``covered`` (same
+        shape, float in [0, 1]), the share of each token's cells that the warp filled.
+        """
+        cfg = self.cfg
+        if cfg.ego_align:
+            self._check_aligned(history_codes, covered)
+            batch, _, steps, h, w = history_codes.shape
+            codes = history_codes.flatten(0, 1)  # (b f, t, h, w)
+            last = history_codes[:, :, -1]  # (b, f, h, w)
+        else:
+            self._check_codes(history_codes, cfg.history, "history_codes")
+            batch, steps, h, w = history_codes.shape
+            codes = history_codes
+            last = history_codes[:, -1:].expand(batch, cfg.future, h, w)
+        n = codes.shape[0]
+        emb = self.embed(codes)  # (n, t, h, w, e)
+        seqs = emb.permute(0, 2, 3, 1, 4).reshape(n * h * w, steps, -1)  # (n h w, t, e)
+        maps = self.temporal(seqs).reshape(n, h, w, steps * cfg.code_dim).permute(0, 3, 1, 2)
+        if covered is not None and cfg.ego_align:
+            maps = torch.cat([maps, covered.flatten(0, 1).to(maps.dtype)], 1)
+        x = self.stem(maps)  # (n, c0, h, w)
+        if self.horizon_embed is not None:
+            horizon = torch.arange(cfg.future, device=x.device).repeat(batch)  # (n,)
+            x = x + self.horizon_embed(horizon)[:, :, None, None]
         skips = []
         for i, block in enumerate(self.down_blocks):
             x = block(x)
@@ -128,21 +171,36 @@ class Predictor(nn.Module):
         logits = self.head(F.silu(self.head_norm(x)))
         # float32 from here (autocast leaves the head in half precision): the copy bonus and
         # the loss are full precision
-        logits = logits.float().reshape(batch, self.cfg.future, self.cfg.num_codes, h, w)
-        last = history_codes[:, -1:, None].expand(batch, self.cfg.future, 1, h, w)
+        logits = logits.float().reshape(batch, cfg.future, cfg.num_codes, h, w)
         bonus = self.copy_logit.view(1, -1, 1, 1, 1).expand(batch, -1, 1, h, w)
-        logits = logits.scatter_add(2, last, bonus)  # + copy_logit[f] at the last code
+        logits = logits.scatter_add(2, last[:, :, None], bonus)  # + copy_logit[f] at the last code
         if future_codes is None:
             return logits, {}
-        self._check_codes(future_codes, self.cfg.future, "future_codes")
+        self._check_codes(future_codes, cfg.future, "future_codes")
         ce = F.cross_entropy(logits.transpose(1, 2), future_codes)  # classes on dim 1
         accuracy = (logits.argmax(2) == future_codes).float().mean()
-        return logits, {"loss": ce, "ce": ce.detach(), "accuracy": accuracy}
+        repeat = (last == future_codes).float().mean()
+        losses = {"loss": ce, "ce": ce.detach(), "accuracy": accuracy, "repeat_accuracy": repeat}
+        return logits, losses
 
     @torch.no_grad()
-    def predict(self, history_codes: Tensor) -> Tensor:
-        """Most likely future codes ``(b, F, h, w)`` int64."""
-        return self(history_codes)[0].argmax(2)
+    def predict(self, history_codes: Tensor, covered: Tensor | None = None) -> Tensor:
+        """Most likely future codes ``(b, F, h, w)`` int64 (arguments as :meth:`forward`)."""
+        return self(history_codes, covered=covered)[0].argmax(2)
+
+    def _check_aligned(self, codes: Tensor, covered: Tensor | None) -> None:
+        cfg = self.cfg
+        if codes.ndim != 5 or codes.shape[1:3] != (cfg.future, cfg.history):
+            raise InputError(
+                f"with ego_align, history_codes must be (b, {cfg.future}, {cfg.history}, h, w),"
+                f" got {tuple(codes.shape)}"
+            )
+        self._check_codes(codes.flatten(0, 1), cfg.history, "history_codes")
+        if covered is None or covered.shape != codes.shape:
+            raise InputError(
+                "with ego_align, covered must be given with the shape of history_codes, got "
+                f"{None if covered is None else tuple(covered.shape)}"
+            )
 
     def _check_codes(self, codes: Tensor, frames: int, name: str) -> None:
         if codes.ndim != 4 or codes.dtype != torch.int64 or codes.shape[1] != frames:
@@ -182,21 +240,59 @@ class VQMamba(nn.Module):
         self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
 
     @torch.no_grad()
-    def target_codes(self, history: Tensor, future: Tensor) -> tuple[Tensor, Tensor]:
-        """``(history_codes (b, H, h, w), future_codes (b, F, h, w))`` from frames."""
-        codes = self.tokenizer.encode(torch.cat([history, future], 1))
-        return codes[:, : history.shape[1]], codes[:, history.shape[1] :]
+    def history_inputs(self, history: Tensor) -> dict[str, Tensor]:
+        """The predictor's inputs for history frames ``(b, H, x, y, z)`` int64: the history
+        codes ``(b, H, h, w)``, or with ``ego_align`` the codes of the history seen from each
+        future frame ``(b, F, H, h, w)`` and the share of each token the warp covered."""
+        if not self.predictor.cfg.ego_align:
+            return {"history_codes": self.tokenizer.encode(history)}
+        frames, covered = self.aligned(history)
+        codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
+        return {"history_codes": codes, "covered": covered}
+
+    @torch.no_grad()
+    def target_codes(self, history: Tensor, future: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+        """``(predictor inputs, future_codes (b, F, h, w))`` from frames.
+
+        The tokenizer's temporal Mamba is causal, so encoding a history followed by a future
+        frame gives the history the codes it gets alone (what the predictor sees at test
+        time) and the future frame its codes in that context, the predictor's target.
+        """
+        steps = history.shape[1]
+        if not self.predictor.cfg.ego_align:
+            codes = self.tokenizer.encode(torch.cat([history, future], 1))
+            return {"history_codes": codes[:, :steps]}, codes[:, steps:]
+        frames, covered = self.aligned(history)  # (b, f, t, x, y, z)
+        sequences = torch.cat([frames, future[:, :, None]], 2)  # (b, f, t + 1, x, y, z)
+        codes = self.tokenizer.encode(sequences.flatten(0, 1)).unflatten(0, frames.shape[:2])
+        inputs = {"history_codes": codes[:, :, :steps], "covered": covered}
+        return inputs, codes[:, :, steps]
+
+    @torch.no_grad()
+    def aligned(self, history: Tensor) -> tuple[Tensor, Tensor]:
+        """The history seen from each future frame (:mod:`fsfnet.models.ego_align`):
+        frames int64 ``(b, F, H, x, y, z)`` and the covered share of every token, float32
+        ``(b, F, H, h, w)``, on the device of ``history``."""
+        from fsfnet.models.ego_align import align_history
+
+        steps = self.predictor.cfg.future
+        labels = history.detach().to("cpu", torch.uint8).numpy()
+        frames, covered = align_history(labels, steps)
+        factor = self.tokenizer.cfg.downsample
+        cells = torch.from_numpy(covered).to(history.device, torch.float32)
+        share = F.avg_pool2d(cells.flatten(0, 2), factor).unflatten(0, covered.shape[:3])
+        return torch.from_numpy(frames).to(history.device, torch.long), share
 
     def forward(self, history: Tensor, future: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Predictor training step on frames ``(b, H, x, y, z)`` and ``(b, F, x, y, z)``
         (int64); the tokenizer is used frozen. Returns the predictor's ``(logits, losses)``."""
-        history_codes, future_codes = self.target_codes(history, future)
-        return self.predictor(history_codes, future_codes)
+        inputs, future_codes = self.target_codes(history, future)
+        return self.predictor(future_codes=future_codes, **inputs)
 
     @torch.no_grad()
     def forecast_codes(self, history: Tensor) -> Tensor:
         """Predicted future codes ``(b, F, h, w)`` of history frames ``(b, H, x, y, z)``."""
-        return self.predictor.predict(self.tokenizer.encode(history))
+        return self.predictor.predict(**self.history_inputs(history))
 
     @torch.no_grad()
     def forecast_probs(self, history: Tensor) -> Tensor:
@@ -207,3 +303,24 @@ class VQMamba(nn.Module):
     def forecast(self, history: Tensor) -> Tensor:
         """Most likely future labels ``(b, F, x, y, z)`` int64."""
         return self.tokenizer.decode(self.forecast_codes(history)).argmax(2)
+
+
+def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int) -> Tensor:
+    """Cross-entropy of ``future`` labels ``(b, F, x, y, z)`` against the decoding of the
+    expected code embedding of ``logits (b, F, K, h, w)``, on one random window of
+    ``crop`` x ``crop`` tokens (the decoder's convs are local). Gradients reach the logits
+    through the decoder, which is not trained here."""
+    h, w = logits.shape[-2:]
+    factor = tokenizer.cfg.downsample
+    crop_h, crop_w = min(crop, h), min(crop, w)
+    top = int(torch.randint(h - crop_h + 1, (1,)))
+    left = int(torch.randint(w - crop_w + 1, (1,)))
+    window = logits[..., top : top + crop_h, left : left + crop_w].float().softmax(2)
+    codebook = tokenizer.quantizer.codebook.detach().float()  # (K, c)
+    expected = torch.einsum("bfkhw,kc->bfhwc", window, codebook)
+    grid = (crop_h * factor, crop_w * factor, tokenizer.cfg.height)
+    decoded = tokenizer._decode_latents(expected, grid)  # (b, F, x, y, z, 18)
+    rows = slice(top * factor, (top + crop_h) * factor)
+    cols = slice(left * factor, (left + crop_w) * factor)
+    labels = future[:, :, rows, cols].reshape(-1)
+    return F.cross_entropy(decoded.reshape(-1, decoded.shape[-1]).float(), labels)

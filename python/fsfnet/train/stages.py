@@ -52,14 +52,30 @@ class TokenizerStep(nn.Module):
 
 
 class PredictorStep(nn.Module):
-    def __init__(self, predictor: nn.Module) -> None:
+    """The predictor on its code loss, plus ``predictor.voxel_loss`` x the voxel loss through
+    the frozen tokenizer's decoder when that weight is set."""
+
+    def __init__(self, predictor: Predictor, tokenizer: Tokenizer) -> None:
         super().__init__()
         self.predictor = predictor
+        self.decoder_of = [tokenizer]  # in a list: not a submodule, so not wrapped or saved
 
     def forward(
-        self, history_codes: torch.Tensor, future_codes: torch.Tensor
+        self,
+        history_codes: torch.Tensor,
+        future_codes: torch.Tensor,
+        covered: torch.Tensor | None = None,
+        future: torch.Tensor | None = None,
     ) -> tuple[Any, dict[str, torch.Tensor]]:
-        return self.predictor(history_codes, future_codes)
+        from fsfnet.models.predictor import decoded_loss
+
+        logits, losses = self.predictor(history_codes, future_codes, covered)
+        cfg = self.predictor.cfg
+        if cfg.voxel_loss > 0 and future is not None:
+            voxel = decoded_loss(self.decoder_of[0], logits, future, cfg.voxel_crop)
+            losses = {**losses, "voxel_ce": voxel.detach()}
+            losses["loss"] = losses["loss"] + cfg.voxel_loss * voxel
+        return logits, losses
 
 
 class FusionStep(nn.Module):
@@ -144,12 +160,23 @@ class TokenizerStage:
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
         self.device = device
+        self.vq = model.vq
         self.module = TokenizerStep(model.tokenizer)
 
-    def _frames(self, batch: dict[str, Any]) -> torch.Tensor:
+    def _frames(self, batch: dict[str, Any], pick: torch.Tensor | None = None) -> torch.Tensor:
+        """The sequences the tokenizer codes: history + future frames (B, H + F, X, Y, Z); with
+        an ego-aligned predictor, the sequences it reads instead: the history seen from
+        future frame ``pick[i]`` (one per window, random unless given) followed by that frame
+        (B, H + 1, X, Y, Z)."""
         history = _labels(batch, "history", self.device)
         future = _labels(batch, "future", self.device)
-        return torch.cat([history, future], dim=1)  # (B, H + F, X, Y, Z)
+        if not self.vq.predictor.cfg.ego_align:
+            return torch.cat([history, future], dim=1)
+        frames, _ = self.vq.aligned(history)  # (B, F, H, X, Y, Z)
+        if pick is None:
+            pick = torch.randint(future.shape[1], (future.shape[0],))
+        rows = torch.arange(future.shape[0])
+        return torch.cat([frames[rows, pick], future[rows, pick][:, None]], dim=1)
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
         return {"frames": self._frames(batch)}
@@ -158,7 +185,9 @@ class TokenizerStage:
         metrics: OccupancyMetrics | None = None
         losses: list[float] = []
         for batch in batches:
-            frames = self._frames(batch)
+            # validation sees the same future frame of a window every time
+            starts = torch.as_tensor(batch["start"]).reshape(-1)
+            frames = self._frames(batch, pick=starts % torch.as_tensor(batch["future"]).shape[1])
             logits, loss = module(frames)
             losses.append(float(loss["loss"]))
             if metrics is None:
@@ -181,46 +210,51 @@ class PredictorStage:
         self.device = device
         self.tokenizer: Tokenizer = _freeze(model.tokenizer)
         self.predictor: Predictor = model.predictor
-        self.module = PredictorStep(model.predictor)
-        self._codes: dict[WindowKey, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.vq = model.vq
+        self.module = PredictorStep(model.predictor, self.tokenizer)
+        self._codes: dict[WindowKey, tuple[dict[str, torch.Tensor], torch.Tensor]] = {}
 
     def begin(self) -> None:
         """On a fresh start: the code embeddings start from the trained tokenizer codebook."""
         self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
 
     @torch.no_grad()
-    def _window_codes(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _window_codes(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """``(predictor inputs, future codes)`` of a batch, from ``VQMamba.target_codes``
+        (cached per window: the tokenizer is frozen)."""
         keys = _keys(batch)
         missing = [i for i, k in enumerate(keys) if k not in self._codes]
         if missing:
             history = _labels(batch, "history", self.device)[missing]
             future = _labels(batch, "future", self.device)[missing]
-            # the temporal Mamba is causal: one pass gives the history the codes it gets
-            # alone and the future the codes it gets in context (the predictor's targets)
-            codes = self.tokenizer.encode(torch.cat([history, future], dim=1)).to(
-                "cpu", torch.int32
-            )
-            h = history.shape[1]
+            inputs, targets = self.vq.target_codes(history, future)
             for j, i in enumerate(missing):
-                self._codes[keys[i]] = (codes[j, :h], codes[j, h:])
-        history_codes = torch.stack([self._codes[k][0] for k in keys]).to(self.device).long()
-        future_codes = torch.stack([self._codes[k][1] for k in keys]).to(self.device).long()
-        return history_codes, future_codes  # (B, H, h, w), (B, F, h, w)
+                cached = {name: _compact(value[j]) for name, value in inputs.items()}
+                self._codes[keys[i]] = (cached, targets[j].to("cpu", torch.int32))
+        entries = [self._codes[k] for k in keys]
+        names = entries[0][0].keys()
+        inputs = {n: torch.stack([e[0][n] for e in entries]).to(self.device) for n in names}
+        inputs = {n: v.long() if n == "history_codes" else v.float() for n, v in inputs.items()}
+        future_codes = torch.stack([e[1] for e in entries]).to(self.device).long()
+        return inputs, future_codes
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
-        history_codes, future_codes = self._window_codes(batch)
-        return {"history_codes": history_codes, "future_codes": future_codes}
+        inputs, future_codes = self._window_codes(batch)
+        future = _labels(batch, "future", self.device)
+        return {**inputs, "future_codes": future_codes, "future": future}
 
     def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
         metrics: OccupancyMetrics | None = None
         losses: list[float] = []
         accuracy: list[float] = []
+        repeat: list[float] = []
         for batch in batches:
-            history_codes, future_codes = self._window_codes(batch)
-            logits, loss = module(history_codes, future_codes)
+            inputs = self.inputs(batch)
+            logits, loss = module(**inputs)
             losses.append(float(loss["loss"]))
+            accuracy.append(float(loss["accuracy"]))
+            repeat.append(float(loss["repeat_accuracy"]))
             codes = logits.argmax(dim=2)  # (B, F, h, w)
-            accuracy.append(float((codes == future_codes).float().mean()))
             pred = _argmax_labels(self.tokenizer.decode(codes).float())
             future = torch.as_tensor(batch["future"])
             if metrics is None:
@@ -229,7 +263,18 @@ class PredictorStage:
         if metrics is None:
             return {}
         scores = _scores(metrics)
-        return {"loss": float(np.mean(losses)), "code_accuracy": float(np.mean(accuracy)), **scores}
+        return {
+            "loss": float(np.mean(losses)),
+            "code_accuracy": float(np.mean(accuracy)),
+            "repeat_code_accuracy": float(np.mean(repeat)),
+            **scores,
+        }
+
+
+def _compact(value: torch.Tensor) -> torch.Tensor:
+    """A cached predictor input on the CPU in a small dtype (codes int32, shares float16)."""
+    dtype = torch.float16 if value.dtype.is_floating_point else torch.int32
+    return value.to("cpu", dtype)
 
 
 class FusionStage:
@@ -242,6 +287,8 @@ class FusionStage:
         self.device = device
         self.tokenizer: Tokenizer = _freeze(model.tokenizer)
         self.predictor: Predictor = _freeze(model.predictor)
+        self.vq = model.vq
+        self.model = model
         train = model.cfg.train
         self.module = FusionStep(
             model.fusion, model.planning, train.planning_weight, train.planning_detach
@@ -269,6 +316,16 @@ class FusionStage:
             {"params": rest, "lr": lr},
         ]
 
+    def clip_sets(self) -> list[list[nn.Parameter]]:
+        """The fusion and the planning head clip their gradient norms apart: at the start
+        the planning gradient is 10-100x the fusion's, and one joint norm scaled the fusion's
+        steps by 0.01-0.1, swinging from step to step."""
+        step = self.module
+        return [
+            [p for p in part.parameters() if p.requires_grad]
+            for part in (step.fusion, step.planning)
+        ]
+
     def _bev_forecast(self, batch: dict[str, Any]) -> torch.Tensor:
         from fsfnet import bevflow
 
@@ -287,11 +344,13 @@ class FusionStage:
     def _vq_probs(self, batch: dict[str, Any]) -> torch.Tensor:
         """VQ-Mamba's forecast (B, F, 18, X, Y, Z), as ``FSFNet.vq_forecast``; the predicted
         codes are cached per window, so a window seen again only pays for the decoding."""
+        if not self.model.cfg.fusion.vq_input:  # the no-vq ablation: VQ-Mamba is not run
+            return self.model.constant_vq_forecast(_labels(batch, "history", self.device))
         keys = _keys(batch)
         missing = [i for i, k in enumerate(keys) if k not in self._codes]
         if missing:
             history = _labels(batch, "history", self.device)[missing]
-            codes = self.predictor.predict(self.tokenizer.encode(history)).to("cpu", torch.int32)
+            codes = self.vq.forecast_codes(history).to("cpu", torch.int32)
             for j, i in enumerate(missing):
                 self._codes[keys[i]] = codes[j]
         codes = torch.stack([self._codes[k] for k in keys]).to(self.device).long()
@@ -355,6 +414,9 @@ class StageRun:
     stages: tuple[str, ...] = STAGES
     resume: bool = False
     time_limits: dict[str, float] | None = None  # seconds per stage, for the demo
+    # The checkpoint the first of ``stages`` starts from, if not the best of the stage before
+    # in ``out`` (the demo trains its no-vq fusion from the predictor of the main run).
+    start: Path | None = None
 
 
 def previous_checkpoint(out: Path, stage: str) -> Path | None:
@@ -419,7 +481,8 @@ def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, 
                 print(
                     f"{stage_name}: nothing to resume ({resume_from} does not exist), training it"
                 )
-            start = previous_checkpoint(run.out, stage_name)
+            first = stage_name == run.stages[0] and run.start is not None
+            start = run.start if first else previous_checkpoint(run.out, stage_name)
             if start is not None:
                 if not start.exists():
                     raise CheckpointError(

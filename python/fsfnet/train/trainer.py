@@ -129,6 +129,12 @@ class Trainer:
         else:
             params = [{"params": [p for p in stage.module.parameters() if p.requires_grad]}]
         self.optimizer = torch.optim.AdamW(decay_groups(params, train_cfg.weight_decay), lr=lr)
+        # Each set of parameters has its gradient norm clipped on its own: a stage that trains
+        # two heads on a summed loss (the fusion and the planning head) must not let the
+        # larger gradient scale the other's steps down.
+        clip_sets = getattr(stage, "clip_sets", None)
+        trainable = [p for p in stage.module.parameters() if p.requires_grad]
+        self._clip_sets: list[list[nn.Parameter]] = clip_sets() if clip_sets else [trainable]
         self.plan = _Plan(1, train_cfg.warmup_steps, train_cfg.schedule, train_cfg.min_lr_ratio)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.plan.factor)
         use_amp = train_cfg.amp and ctx.device.type == "cuda"
@@ -260,13 +266,16 @@ class Trainer:
         self.scaler.scale(loss).backward()
         if self.cfg.grad_clip > 0:
             self.scaler.unscale_(self.optimizer)
-            params = [p for p in self.stage.module.parameters() if p.requires_grad]
-            torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+            self._clip_gradients()
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
         self.step += 1
         return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}, samples
+
+    def _clip_gradients(self) -> None:
+        for params in self._clip_sets:
+            torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
 
     # -- bookkeeping ----------------------------------------------------------------------
 
