@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from fsfnet.cli import build_parser, main
 from fsfnet.demo import _ensure_data
@@ -54,3 +55,27 @@ def test_demo_writes_table_results_and_pictures(
     assert _ensure_data(out / "data", GRID, parsed) == out / "data"
     assert (out / "data" / "demo-dataset.txt").stat().st_mtime_ns == stamp
     assert "generating" not in capsys.readouterr().out
+
+
+def test_demo_ablation_reports_the_no_vq_fusion_beside_fsfnet(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--minutes", "0.1", "--grid", "32", "32", "16"]
+    args += ["--train-scenes", "1", "--val-scenes", "1", "--test-scenes", "1", "--frames", "9"]
+    args += ["--pictures", "0", "--ablation"]
+    assert main(args) == 0
+    assert "FSF-Net w/o VQ-Mamba" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["methods"]) == {*METHODS, "no-vq"}
+    checkpoint = torch.load(
+        out / "train" / "no-vq" / "fusion" / "best.pt", map_location="cpu", weights_only=True
+    )
+    assert checkpoint["config"]["fusion"]["vq_input"] is False
+    main_run = torch.load(
+        out / "train" / "fusion" / "best.pt", map_location="cpu", weights_only=True
+    )
+    assert main_run["config"]["fusion"]["vq_input"] is True
+    # both fusions start from the same predictor
+    predictor = [k for k in main_run["model"] if k.startswith("vq.predictor.")]
+    assert all(torch.equal(main_run["model"][k], checkpoint["model"][k]) for k in predictor)

@@ -167,3 +167,24 @@ def test_aligned_vq_mamba_targets_are_the_codes_it_forecasts_from() -> None:
     assert torch.equal(future_codes[:, 2], expected)
     probs = model.forecast_probs(history)
     assert probs.shape == (1, 3, 18, 48, 48, 16)
+
+
+def test_expected_decoding_decodes_the_mean_code_vector() -> None:
+    torch.manual_seed(9)
+    tok_cfg = dataclasses.replace(_tokenizer_cfg(), height=8)
+    model = VQMamba(tok_cfg, _small(decode="expected")).eval()
+    history = torch.randint(0, 18, (1, 4, 16, 16, 8))
+    logits, _ = model.predictor(model.tokenizer.encode(history))
+    weights = logits.softmax(2)  # (b, f, k, h, w)
+    codebook = model.tokenizer.quantizer.codebook
+    mean = (weights[:, :, :, None] * codebook[None, None, :, :, None, None]).sum(2)
+    expected = model.tokenizer.decode_latents(mean.permute(0, 1, 3, 4, 2)).softmax(2)
+    torch.testing.assert_close(model.forecast_probs(history), expected)
+    # argmax decoding of the same weights is the decoding of the most likely codes
+    model.predictor.cfg.decode = "argmax"
+    codes = logits.argmax(2)
+    torch.testing.assert_close(
+        model.forecast_probs(history), model.tokenizer.decode(codes).float().softmax(2)
+    )
+    with pytest.raises(InputError, match="decode"):
+        Predictor(_small(decode="mode"))

@@ -25,6 +25,8 @@ from fsfnet.errors import InputError
 from fsfnet.models.mamba import SCAN_ORDERS, Mamba2D, ResidualMamba
 from fsfnet.models.tokenizer import Tokenizer, TokenizerConfig
 
+DECODES = ("argmax", "expected")
+
 
 @dataclass
 class PredictorConfig:
@@ -56,6 +58,10 @@ class PredictorConfig:
     # it. Decoded on a random window of ``voxel_crop`` x ``voxel_crop`` tokens. 0: off.
     voxel_loss: float = 0.0
     voxel_crop: int = 8
+    # How the forecast codes become the VQ-Mamba forecast: "argmax" (the paper: the most
+    # likely code of every token, decoded) or "expected" (beyond the paper: the expected code
+    # embedding under the predicted distribution, decoded; what the voxel loss trains).
+    decode: str = "argmax"
     scan_method: str = "auto"
 
     @classmethod
@@ -83,6 +89,8 @@ class Predictor(nn.Module):
         super().__init__()
         if len(cfg.channels) < 1:
             raise InputError("predictor channels must name at least one scale")
+        if cfg.decode not in DECODES:
+            raise InputError(f"predictor.decode must be one of {DECODES}, got {cfg.decode!r}")
         self.cfg = cfg
         mamba_kwargs = {"d_state": cfg.d_state, "scan_method": cfg.scan_method}
         self.embed = nn.Embedding(cfg.num_codes, cfg.code_dim)
@@ -295,14 +303,28 @@ class VQMamba(nn.Module):
         return self.predictor.predict(**self.history_inputs(history))
 
     @torch.no_grad()
+    def forecast_latents(self, history: Tensor) -> Tensor:
+        """The code vectors ``(b, F, h, w, c)`` the forecast decodes: the most likely codes'
+        entries, or with ``predictor.decode="expected"`` the expected embeddings."""
+        logits, _ = self.predictor(**self.history_inputs(history))
+        return self.latents_of(logits)
+
+    def latents_of(self, logits: Tensor) -> Tensor:
+        """Predictor logits ``(b, F, K, h, w)`` -> code vectors ``(b, F, h, w, c)``."""
+        if self.predictor.cfg.decode == "expected":
+            codebook = self.tokenizer.quantizer.codebook.detach().float()
+            return torch.einsum("bfkhw,kc->bfhwc", logits.float().softmax(2), codebook)
+        return self.tokenizer.quantizer.lookup(logits.argmax(2))
+
+    @torch.no_grad()
     def forecast_probs(self, history: Tensor) -> Tensor:
         """Coarse forecast ``S^_p``: class probabilities ``(b, F, 18, x, y, z)`` (float32)."""
-        return self.tokenizer.decode(self.forecast_codes(history)).float().softmax(2)
+        return self.tokenizer.decode_latents(self.forecast_latents(history)).float().softmax(2)
 
     @torch.no_grad()
     def forecast(self, history: Tensor) -> Tensor:
         """Most likely future labels ``(b, F, x, y, z)`` int64."""
-        return self.tokenizer.decode(self.forecast_codes(history)).argmax(2)
+        return self.tokenizer.decode_latents(self.forecast_latents(history)).argmax(2)
 
 
 def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int) -> Tensor:

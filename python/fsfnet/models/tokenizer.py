@@ -196,9 +196,18 @@ class Tokenizer(nn.Module):
         """Logits ``(b, t, 18, x, y, z)`` of code indices ``codes (b, t, h, w)``."""
         if codes.ndim != 4:
             raise InputError(f"codes must be (b, t, h, w), got shape {tuple(codes.shape)}")
+        return self.decode_latents(self.quantizer.lookup(codes))
+
+    def decode_latents(self, latents: Tensor) -> Tensor:
+        """Logits ``(b, t, 18, x, y, z)`` of code vectors ``latents (b, t, h, w, c)``: codebook
+        entries, or any point between them (an expected embedding, say)."""
+        if latents.ndim != 5 or latents.shape[-1] != self.cfg.code_dim:
+            raise InputError(
+                f"latents must be (b, t, h, w, {self.cfg.code_dim}), got {tuple(latents.shape)}"
+            )
         factor = self.cfg.downsample
-        grid = (codes.shape[2] * factor, codes.shape[3] * factor, self.cfg.height)
-        logits = self._decode_latents(self.quantizer.lookup(codes), grid)
+        grid = (latents.shape[2] * factor, latents.shape[3] * factor, self.cfg.height)
+        logits = self._decode_latents(latents, grid)
         return logits.permute(0, 1, 5, 2, 3, 4)  # (b, t, k, x, y, z), a view
 
     def _decode_latents(self, quantized: Tensor, grid: tuple[int, ...]) -> Tensor:

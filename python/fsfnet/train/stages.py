@@ -254,8 +254,8 @@ class PredictorStage:
             losses.append(float(loss["loss"]))
             accuracy.append(float(loss["accuracy"]))
             repeat.append(float(loss["repeat_accuracy"]))
-            codes = logits.argmax(dim=2)  # (B, F, h, w)
-            pred = _argmax_labels(self.tokenizer.decode(codes).float())
+            decoded = self.tokenizer.decode_latents(self.vq.latents_of(logits))
+            pred = _argmax_labels(decoded.float())
             future = torch.as_tensor(batch["future"])
             if metrics is None:
                 metrics = OccupancyMetrics(horizons=future.shape[1])
@@ -294,7 +294,7 @@ class FusionStage:
             model.fusion, model.planning, train.planning_weight, train.planning_detach
         )
         self._bev: dict[WindowKey, np.ndarray] = {}
-        self._codes: dict[WindowKey, torch.Tensor] = {}
+        self._latents: dict[WindowKey, torch.Tensor] = {}
         self.table_lr_scale = train.fusion_table_lr_scale
         self.val_steps = train.fusion_val_steps
 
@@ -342,19 +342,20 @@ class FusionStage:
 
     @torch.no_grad()
     def _vq_probs(self, batch: dict[str, Any]) -> torch.Tensor:
-        """VQ-Mamba's forecast (B, F, 18, X, Y, Z), as ``FSFNet.vq_forecast``; the predicted
-        codes are cached per window, so a window seen again only pays for the decoding."""
+        """VQ-Mamba's forecast (B, F, 18, X, Y, Z), as ``FSFNet.vq_forecast``; the code
+        vectors it decodes are cached per window, so a window seen again only pays for the
+        decoding."""
         if not self.model.cfg.fusion.vq_input:  # the no-vq ablation: VQ-Mamba is not run
             return self.model.constant_vq_forecast(_labels(batch, "history", self.device))
         keys = _keys(batch)
-        missing = [i for i, k in enumerate(keys) if k not in self._codes]
+        missing = [i for i, k in enumerate(keys) if k not in self._latents]
         if missing:
             history = _labels(batch, "history", self.device)[missing]
-            codes = self.vq.forecast_codes(history).to("cpu", torch.int32)
+            latents = self.vq.forecast_latents(history).cpu()
             for j, i in enumerate(missing):
-                self._codes[keys[i]] = codes[j]
-        codes = torch.stack([self._codes[k] for k in keys]).to(self.device).long()
-        logits = self.tokenizer.decode(codes).float().movedim(2, -1)  # (B, F, X, Y, Z, 18)
+                self._latents[keys[i]] = latents[j]
+        latents = torch.stack([self._latents[k] for k in keys]).to(self.device)
+        logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
         # softmax over contiguous rows; returned as the (B, F, 18, X, Y, Z) view of them
         return torch.softmax(logits, dim=-1).movedim(-1, 2)
 
