@@ -153,10 +153,11 @@ def test_oracle_scores_perfectly_and_baseline_planner_is_scored(dataset: Path) -
     oracle = results.methods["oracle"].horizons
     assert all(h.iou == pytest.approx(100.0) and h.miou == pytest.approx(100.0) for h in oracle)
     assert results.methods["copy"].horizons[0].iou < 100.0
-    assert list(results.planning) == ["oracle", "constant-velocity"]
+    assert list(results.planning) == ["oracle", "constant-velocity", "constant-acceleration"]
     assert results.planning["oracle"].l2["1s"] == pytest.approx(0.0)
     # the ego drives 1 m per frame: the constant-velocity plan is exact here too
     assert results.planning["constant-velocity"].l2["1s"] == pytest.approx(0.0, abs=1e-5)
+    assert results.planning["constant-acceleration"].l2["1s"] == pytest.approx(0.0, abs=1e-5)
     text = markdown(results)
     assert "Protocol: **occ3d**" in text and "| Copy-Paste | Next-2 |" in text
     assert "| Constant velocity |" in planning_table(results)

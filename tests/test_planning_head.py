@@ -1,12 +1,21 @@
-"""Planning head: output shape, the constant-velocity start, gradients, and that it learns."""
+"""Planning head: output shape, the extrapolation it starts at, gradients, and that it learns."""
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 import torch
 
 from fsfnet.errors import InputError
-from fsfnet.models.planning import PlanningConfig, PlanningHead, constant_velocity
+from fsfnet.models.planning import (
+    PlanningConfig,
+    PlanningHead,
+    constant_acceleration,
+    constant_velocity,
+)
+from fsfnet.planning_metrics import constant_acceleration as numpy_constant_acceleration
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -22,17 +31,28 @@ def _straight_history(b: int, speed: float = 2.0) -> torch.Tensor:
     return torch.stack([steps, torch.zeros(4)], dim=-1).expand(b, 4, 2).clone()
 
 
-def test_untrained_head_is_constant_velocity() -> None:
+def test_untrained_head_is_its_extrapolation() -> None:
     head = _head()
+    assert head.cfg.extrapolation == "constant-acceleration"
     features = torch.randn(2, 3, head.cfg.feature_dim, 8, 8)
     traj, losses = head(features, _straight_history(2))
     assert traj.shape == (2, 3, 2)
     assert losses == {}
     expected = torch.tensor([[2.0, 0.0], [4.0, 0.0], [6.0, 0.0]]).expand(2, 3, 2)
-    assert torch.allclose(traj, expected)
+    assert torch.allclose(traj, expected)  # no acceleration: constant velocity
     # A curved history: the last displacement (1, 1) repeats from the last position (0, 0).
     history = torch.tensor([[[-3.0, -0.5], [-2.0, -0.5], [-1.0, -1.0], [0.0, 0.0]]])
     assert torch.allclose(constant_velocity(history, 2), torch.tensor([[[1.0, 1.0], [2.0, 2.0]]]))
+    # its change from the step before, (1, 1) - (1, -0.5) = (0, 1.5), keeps adding:
+    # displacements (1, 2.5) then (1, 4)
+    by_hand = torch.tensor([[[1.0, 2.5], [2.0, 6.5]]])
+    assert torch.allclose(constant_acceleration(history, 2), by_hand)
+    assert torch.allclose(head(features[:1], history)[0][:, :2], by_hand)
+    np.testing.assert_allclose(numpy_constant_acceleration(history.numpy(), 2), by_hand.numpy())
+    cv_head = PlanningHead(dataclasses.replace(head.cfg, extrapolation="constant-velocity"))
+    assert torch.allclose(cv_head(features[:1], history)[0][:, :2], constant_velocity(history, 2))
+    with pytest.raises(InputError, match="extrapolation"):
+        PlanningHead(dataclasses.replace(head.cfg, extrapolation="magic"))
 
 
 def test_loss_and_gradients_reach_features_and_every_parameter() -> None:

@@ -11,6 +11,7 @@ from fsfnet.planning_metrics import (
     EGO_LENGTH_M,
     PlanningMetrics,
     boxes_map,
+    constant_acceleration,
     constant_velocity,
     ego_collisions,
     headings,
@@ -159,6 +160,15 @@ def test_constant_velocity_baseline() -> None:
     history = np.array([[[-3.0, -0.5], [-2.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]])
     np.testing.assert_allclose(constant_velocity(history, 3)[0], [[1, 0], [2, 0], [3, 0]])
     np.testing.assert_allclose(constant_velocity(history[:, -1:], 2), np.zeros((1, 2, 2)))
+
+
+def test_constant_acceleration_baseline() -> None:
+    # braking: displacements 3, 2, 1 m -> 0 m, then -1 m (the rule does not stop at zero)
+    history = np.array([[[-6.0, 0.0], [-3.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]])
+    np.testing.assert_allclose(constant_acceleration(history, 2)[0], [[0, 0], [-1, 0]])
+    np.testing.assert_allclose(
+        constant_acceleration(history[:, -2:], 2), constant_velocity(history[:, -2:], 2)
+    )
 
 
 def test_bad_trajectories_are_refused() -> None:

@@ -89,8 +89,9 @@ def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
         val = [r for r in log if r["stage"] == stage and r["split"] == "val"]
         assert [r["step"] for r in train] == [1, 2]
         assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train)
-        # every epoch; the fusion also validates its starting point (the BEV-flow forecast)
-        assert [r["step"] for r in val] == ([0, 1, 2] if stage == "fusion" else [1, 2])
+        # every epoch; the predictor and the fusion also score their starting point (copying
+        # the last codes, the BEV-flow forecast)
+        assert [r["step"] for r in val] == ([1, 2] if stage == "tokenizer" else [0, 1, 2])
         assert all(0 <= r["miou"] <= 100 and 0 <= r["iou"] <= 100 for r in val)
         payload = load_checkpoint(trained / stage / "last.pt")
         assert (payload["stage"], payload["step"], payload["epoch"]) == (stage, 2, 2)
@@ -141,6 +142,21 @@ def test_fusion_tables_learn_at_their_own_rate() -> None:
     grouped = [id(p) for p in tables["params"] + rest["params"]]
     trained = [id(p) for p in stage.module.parameters() if p.requires_grad]
     assert sorted(grouped) == sorted(trained)  # every trained parameter, once
+
+
+def test_predictor_copy_bonus_learns_at_its_own_rate() -> None:
+    from fsfnet.train.stages import PredictorStage
+
+    model = FSFNet(_config())
+    stage = PredictorStage(model, torch.device("cpu"))
+    copy, rest = stage.param_groups(1e-3)
+    scale = _config().train.predictor_copy_lr_scale
+    assert scale > 1 and copy["lr"] == pytest.approx(1e-3 * scale) and rest["lr"] == 1e-3
+    assert copy["params"] == [model.predictor.copy_logit]
+    grouped = [id(p) for p in copy["params"] + rest["params"]]
+    trained = [id(p) for p in stage.module.parameters() if p.requires_grad]
+    assert sorted(grouped) == sorted(trained)  # every trained parameter, once
+    assert stage.validate_at_start  # the copying start is a candidate for best.pt
 
 
 def test_fusion_and_planning_clip_their_gradients_apart(tmp_path: Path) -> None:

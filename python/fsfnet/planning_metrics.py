@@ -203,6 +203,22 @@ def constant_velocity(history_traj: np.ndarray, steps: int) -> np.ndarray:
     return (history[:, -1:] + k * velocity[:, None]).astype(np.float32)
 
 
+def constant_acceleration(history_traj: np.ndarray, steps: int) -> np.ndarray:
+    """Planning baseline: keep the last step's change of displacement as well.
+
+    Step ``k`` lies at ``p + k v + a k (k + 1) / 2`` with ``v`` the last displacement and
+    ``a`` its change from the one before; constant velocity with fewer than 3 positions.
+    """
+    history = _check_traj(history_traj, "history_traj")
+    if history.shape[1] < 3:
+        return constant_velocity(history, steps)
+    velocity = history[:, -1] - history[:, -2]
+    acceleration = velocity - (history[:, -2] - history[:, -3])
+    k = np.arange(1, steps + 1, dtype=np.float64)[None, :, None]
+    moved = k * velocity[:, None] + 0.5 * k * (k + 1) * acceleration[:, None]
+    return (history[:, -1:] + moved).astype(np.float32)
+
+
 @dataclass
 class PlanningReport:
     """Planning scores; keys like ``"1s"`` (where the horizon reaches) and ``"avg"``.

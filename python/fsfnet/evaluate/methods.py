@@ -24,6 +24,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "no-fusion": "w/o Quality-Fusion",
     "no-vq": "FSF-Net w/o VQ-Mamba",
     "constant-velocity": "Constant velocity",
+    "constant-acceleration": "Constant acceleration",
 }
 
 

@@ -20,12 +20,17 @@ from fsfnet.planning_metrics import (
     PlanningMetrics,
     PlanningReport,
     boxes_map,
+    constant_acceleration,
     constant_velocity,
     obstacle_map,
     obstacles_in_reference_frame,
 )
 
-BASELINE_PLANNER = "constant-velocity"
+# Non-learned planners scored beside every trajectory a method returns.
+BASELINE_PLANNERS = {
+    "constant-velocity": constant_velocity,
+    "constant-acceleration": constant_acceleration,
+}
 BOXES_KEY = "future_boxes"  # optional (B, F, N, 5) agent boxes x, y, yaw, length, width
 
 
@@ -86,7 +91,7 @@ def evaluate(
     of batch dicts (e.g. a DataLoader; tensors become numpy). ``limit`` caps the samples;
     ``keep_examples`` keeps the first N samples with their predictions for pictures.
     Planning is scored for every method that returns a trajectory, beside the
-    constant-velocity baseline.
+    constant-velocity and constant-acceleration baselines.
     """
     if not methods:
         raise InputError("methods must name at least one method")
@@ -107,7 +112,10 @@ def evaluate(
             occupancy = {n: OccupancyMetrics(future, protocol) for n in names}
         obstacles = _obstacles(batch)
         gt_traj = batch.get("future_traj")
-        planned = {BASELINE_PLANNER: constant_velocity(batch["history_traj"], future)}
+        planned = {
+            name: planner(batch["history_traj"], future)
+            for name, planner in BASELINE_PLANNERS.items()
+        }
         predicted: dict[str, np.ndarray] = {}
         for method in methods:
             prediction = method.predict(batch)
@@ -141,9 +149,8 @@ def evaluate(
     if samples == 0:
         raise InputError("the data yielded no sample to evaluate")
     # the baseline planner goes last in tables
-    ordered = {k: v for k, v in planning.items() if k != BASELINE_PLANNER}
-    if BASELINE_PLANNER in planning:
-        ordered[BASELINE_PLANNER] = planning[BASELINE_PLANNER]
+    ordered = {k: v for k, v in planning.items() if k not in BASELINE_PLANNERS}
+    ordered.update({k: planning[k] for k in BASELINE_PLANNERS if k in planning})
     return Results(
         protocol=protocol,
         history=history,

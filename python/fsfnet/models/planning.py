@@ -2,9 +2,9 @@
 
 One query per future frame attends (cross-attention) to tokens of the fused forecast
 features, average-pooled to ``pool x pool`` per future frame, and to one token per history
-step of the ego motion. The head predicts a correction to the constant-velocity
-extrapolation of the history (its output layer starts at zero, so an untrained head is the
-constant-velocity baseline). Trajectories are cumulative positions in metres in the ego
+step of the ego motion. The head predicts a correction to an extrapolation of the history,
+constant acceleration by default (``extrapolation``; its output layer starts at zero, so an
+untrained head is that baseline). Trajectories are cumulative positions in metres in the ego
 frame of the last history frame (docs/internals.md); the loss is the mean squared L2
 distance per future step.
 
@@ -32,6 +32,10 @@ class PlanningConfig:
     horizons: int = 8  # most future frames supported (one learned query each)
     max_history: int = 8  # most history frames supported (one learned step embedding each)
     position_scale: float = 10.0  # metres per unit when positions enter the network
+    # The extrapolation the head corrects (its untrained output): "constant-acceleration"
+    # (the last displacement and its last change kept; half the L2 of constant velocity on
+    # the synthetic drives, which brake and accelerate) or "constant-velocity".
+    extrapolation: str = "constant-acceleration"
 
     @classmethod
     def paper(cls) -> PlanningConfig:
@@ -51,6 +55,25 @@ def constant_velocity(history_traj: Tensor, steps: int) -> Tensor:
         velocity = last - history_traj[:, -2]
     ahead = torch.arange(1, steps + 1, dtype=history_traj.dtype, device=history_traj.device)
     return last[:, None] + ahead[None, :, None] * velocity[:, None]
+
+
+def constant_acceleration(history_traj: Tensor, steps: int) -> Tensor:
+    """(B, steps, 2): step k at ``p + k v + a k (k + 1) / 2``, ``v`` the last displacement and
+    ``a`` its last change (constant velocity with fewer than 3 positions)."""
+    if history_traj.shape[1] < 3:
+        return constant_velocity(history_traj, steps)
+    velocity = history_traj[:, -1] - history_traj[:, -2]
+    acceleration = velocity - (history_traj[:, -2] - history_traj[:, -3])
+    ahead = torch.arange(1, steps + 1, dtype=history_traj.dtype, device=history_traj.device)
+    k = ahead[None, :, None]
+    moved = k * velocity[:, None] + 0.5 * k * (k + 1) * acceleration[:, None]
+    return history_traj[:, -1][:, None] + moved
+
+
+EXTRAPOLATIONS = {
+    "constant-velocity": constant_velocity,
+    "constant-acceleration": constant_acceleration,
+}
 
 
 def _ego_state(history_traj: Tensor) -> Tensor:
@@ -90,6 +113,11 @@ class PlanningHead(nn.Module):
 
     def __init__(self, cfg: PlanningConfig) -> None:
         super().__init__()
+        if cfg.extrapolation not in EXTRAPOLATIONS:
+            raise InputError(
+                f"planning.extrapolation must be one of {tuple(EXTRAPOLATIONS)}, "
+                f"got {cfg.extrapolation!r}"
+            )
         self.cfg = cfg
         d = cfg.d_model
         self.scene_proj = nn.Linear(cfg.feature_dim, d)
@@ -137,7 +165,8 @@ class PlanningHead(nn.Module):
         memory = torch.cat([scene, history], dim=1)
         for layer in self.layers:
             queries = layer(queries, memory)
-        traj = constant_velocity(history_traj, f) + self.out(self.norm(queries)) * scale
+        base = EXTRAPOLATIONS[self.cfg.extrapolation](history_traj, f)
+        traj = base + self.out(self.norm(queries)) * scale
 
         if target_traj is None:
             return traj, {}

@@ -96,7 +96,9 @@ class TokenizerConfig:
             in_kernel=1,
             code_dim=32,
             d_state=8,
-            lovasz_voxels=50_000,
+            # sorting the Lovasz errors was a fifth of a step at 50 000 voxels; at 16 384 the
+            # demo's tokenizer runs 1.2x the steps and reconstructs better in the same time
+            lovasz_voxels=16_384,
             # measured (benchmarks/bench_tokenizer_quality.py): 32 x 32 windows run 4x the
             # steps of 64 x 64 ones at the same quality per step; the logit gain and height
             # bias reach confident logits in tens of steps

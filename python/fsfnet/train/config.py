@@ -52,6 +52,11 @@ class TrainConfig:
     # voxel) learn at this multiple of fusion_lr: a gate logit must travel several units to
     # switch sources, which Adam's ~lr-sized steps would take thousands of steps to do.
     fusion_table_lr_scale: float = 1.0
+    # The predictor's copy bonus (one logit per future frame, starting at
+    # predictor.copy_prior, several nats) learns at this multiple of predictor_lr, so that a
+    # short run can lower it where the last codes are wrong (at 1x it moves ~0.3 nat in 150
+    # steps and the predictor stays a copy of its input).
+    predictor_copy_lr_scale: float = 1.0
     val_batches: int = 0  # validation batches per run; 0 = the whole split
     log_every: int = 10  # optimizer steps between lines of the metrics log
     seed: int = 0
@@ -72,6 +77,7 @@ class TrainConfig:
             predictor_lr=2e-3,
             fusion_lr=3e-3,
             fusion_table_lr_scale=10.0,
+            predictor_copy_lr_scale=30.0,
             warmup_steps=20,
             workers=0,  # loading a small grid is cheaper than a worker process on 2 cores
             val_batches=8,
@@ -105,6 +111,7 @@ class TrainConfig:
             "planning_weight",
             "fusion_val_steps",
             "fusion_table_lr_scale",
+            "predictor_copy_lr_scale",
         ):
             if getattr(self, name) < 0:
                 raise InputError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")

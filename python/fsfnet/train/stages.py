@@ -205,6 +205,7 @@ class PredictorStage:
     """Stage 2: future codes from history codes, against the frozen tokenizer's codes."""
 
     name = "predictor"
+    validate_at_start = True  # the untrained predictor copies its input: the bar to beat
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
         self.device = device
@@ -212,11 +213,18 @@ class PredictorStage:
         self.predictor: Predictor = model.predictor
         self.vq = model.vq
         self.module = PredictorStep(model.predictor, self.tokenizer)
+        self.copy_lr_scale = model.cfg.train.predictor_copy_lr_scale
         self._codes: dict[WindowKey, tuple[dict[str, torch.Tensor], torch.Tensor]] = {}
 
     def begin(self) -> None:
         """On a fresh start: the code embeddings start from the trained tokenizer codebook."""
         self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
+
+    def param_groups(self, lr: float) -> list[dict[str, Any]]:
+        """The copy bonus at ``predictor_copy_lr_scale * lr``, the rest at ``lr``."""
+        copy = self.predictor.copy_logit
+        rest = [p for p in self.module.parameters() if p.requires_grad and p is not copy]
+        return [{"params": [copy], "lr": lr * self.copy_lr_scale}, {"params": rest, "lr": lr}]
 
     @torch.no_grad()
     def _window_codes(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
