@@ -13,6 +13,8 @@ Usage::
 
     python benchmarks/bench_train.py                        # everything (~15 min on 2 cores)
     python benchmarks/bench_train.py --demo-results DIR     # reuse a finished demo's results
+    python benchmarks/bench_train.py --demo-only --ablation --minutes 40 --train-scenes 20 \
+        --frames 40                                          # the demo at 4x its budget
     python benchmarks/bench_train.py --skip-demo --grid 64 64 16
 """
 
@@ -37,14 +39,19 @@ DEFAULT_THREADS = torch.get_num_threads()
 
 
 def demo_table(args: argparse.Namespace) -> None:
-    """Run (or read) the demo and check FSF-Net against BEV-Flow and VQ-Mamba."""
+    """Run (or read) the demo and print its table and the learning checks: VQ-Mamba against
+    Copy-Paste, FSF-Net against the better of BEV-Flow and VQ-Mamba (and the no-vq fusion),
+    the predictor against repeating its input, the planning head against the baselines."""
     if args.demo_results is None:
         from fsfnet.cli import main
 
         out = Path(tempfile.mkdtemp(prefix="fsfnet-bench-demo-"))
         command = ["demo", "--out", str(out), "--minutes", str(args.minutes), "--pictures", "0"]
+        command += ["--train-scenes", str(args.train_scenes), "--frames", str(args.frames)]
         if args.demo_grid:
             command += ["--grid", *map(str, args.demo_grid)]
+        if args.ablation:
+            command.append("--ablation")
         started = time.perf_counter()
         main(command)
         print(f"demo wall time: {time.perf_counter() - started:.0f} s")
@@ -59,19 +66,40 @@ def demo_table(args: argparse.Namespace) -> None:
     for name, rows in methods.items():
         cells = [f"{r['iou']:.2f}" for r in rows] + [f"{r['miou']:.2f}" for r in rows]
         print(f"| {name} | " + " | ".join(cells) + " |")
-    ahead = [
-        methods["fsfnet"][i]["miou"]
-        > max(methods["bevflow"][i]["miou"], methods["vq-mamba"][i]["miou"])
-        for i in range(len(horizons))
-    ]
-    margins = [
-        methods["fsfnet"][i]["miou"]
-        - max(methods["bevflow"][i]["miou"], methods["vq-mamba"][i]["miou"])
-        for i in range(len(horizons))
-    ]
-    verdict = "MET" if all(ahead) else "NOT MET"
-    shown = ", ".join(f"{m:+.2f}" for m in margins)
-    print(f"\ntarget FSF-Net mIoU > max(BEV-Flow, VQ-Mamba) at every horizon: {verdict} ({shown})")
+
+    def gap(a: str, b: str | tuple[str, ...], metric: str) -> str:
+        others = (b,) if isinstance(b, str) else b
+        return ", ".join(
+            f"{methods[a][i][metric] - max(methods[o][i][metric] for o in others):+.2f}"
+            for i in range(len(horizons))
+        )
+
+    print("\n## Learning checks (Next-1..F)\n")
+    print(
+        f"VQ-Mamba - Copy-Paste: mIoU {gap('vq-mamba', 'copy', 'miou')}; "
+        f"IoU {gap('vq-mamba', 'copy', 'iou')}"
+    )
+    best = ("bevflow", "vq-mamba")
+    print(
+        f"FSF-Net - max(BEV-Flow, VQ-Mamba): mIoU {gap('fsfnet', best, 'miou')}; "
+        f"IoU {gap('fsfnet', best, 'iou')}"
+    )
+    if "no-vq" in methods:
+        print(
+            f"FSF-Net - no-vq fusion: mIoU {gap('fsfnet', 'no-vq', 'miou')}; "
+            f"IoU {gap('fsfnet', 'no-vq', 'iou')}"
+        )
+    predictor = out / "train" / "predictor" / "best.pt"
+    if predictor.is_file():
+        from fsfnet.demo import predictor_summary
+
+        print(predictor_summary(predictor))
+    for name, plan in results.get("planning", {}).items():
+        l2, hit = plan["l2"], plan["collision"]
+        print(
+            f"planning {name}: L2 {l2['1s']:.2f} / {l2['2s']:.2f} m, "
+            f"collision {hit['1s']:.2f} / {hit['2s']:.2f} % at 1 s / 2 s"
+        )
 
 
 def parameter_counts() -> FSFNet:
@@ -162,14 +190,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demo-results", type=Path, help="folder of a finished demo run")
     parser.add_argument("--skip-demo", action="store_true")
+    parser.add_argument("--demo-only", action="store_true", help="the demo part alone")
     parser.add_argument("--minutes", type=float, default=10.0, help="demo budget")
     parser.add_argument("--demo-grid", type=int, nargs=3, help="demo grid (default: the demo's)")
+    parser.add_argument("--train-scenes", type=int, default=8, help="demo training scenes")
+    parser.add_argument("--frames", type=int, default=30, help="demo frames per scene")
+    parser.add_argument("--ablation", action="store_true", help="demo with the no-vq fusion")
     parser.add_argument("--grid", type=int, nargs=3, default=[64, 64, 16], help="throughput grid")
     parser.add_argument("--steps", type=int, default=6, help="steps per stage for throughput")
     parser.add_argument("--repeats", type=int, default=3, help="latency repeats")
     args = parser.parse_args()
     if not args.skip_demo:
         demo_table(args)
+    if args.demo_only:
+        return
     model = parameter_counts()
     inference_latency(model, args.repeats)
     del model

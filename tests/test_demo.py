@@ -28,6 +28,7 @@ def test_demo_writes_table_results_and_pictures(
     for name in ("Copy-Paste", "BEV-Flow", "VQ-Mamba", "FSF-Net", "Next-4 mIoU"):
         assert name in printed
     assert str(out) in printed  # says where everything is
+    assert "predictor (validation): code accuracy" in printed  # beside repeating the codes
 
     results = json.loads((out / "results.json").read_text())
     assert (results["history"], results["future"], results["samples"]) == (4, 4, 1)

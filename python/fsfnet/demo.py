@@ -110,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"training done ({time.perf_counter() - started:.0f} s); model: {checkpoint}")
     assert checkpoint is not None
     print(validation_summary(checkpoint))
+    print(predictor_summary(out / "train" / "predictor" / "best.pt"))
 
     ablation = None
     if args.ablation:
@@ -307,6 +308,24 @@ def validation_summary(checkpoint: Path) -> str:
             if step == 0
             else "\nnote: the kept fusion is not better than BEV flow on validation"
         )
+    return line
+
+
+def predictor_summary(checkpoint: Path) -> str:
+    """The kept predictor's validation code accuracy beside the accuracy of repeating the last
+    history frame's codes (the bar a predictor has to clear to have learnt anything)."""
+    from fsfnet.train.checkpoint import load_checkpoint
+
+    metrics = load_checkpoint(checkpoint)["metrics"]
+    if not {"code_accuracy", "repeat_code_accuracy"} <= metrics.keys():
+        return "predictor: no code accuracy in the checkpoint"
+    learned, repeat = metrics["code_accuracy"], metrics["repeat_code_accuracy"]
+    line = (
+        f"predictor (validation): code accuracy {learned:.3f}, repeating the last history "
+        f"frame's codes {repeat:.3f}"
+    )
+    if learned <= repeat:
+        line += " (the predictor does not beat repeating its input yet)"
     return line
 
 
