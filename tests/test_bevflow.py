@@ -435,6 +435,7 @@ POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
         (lambda: bevflow.warp(VOL, np.full((3, 3), np.nan)), "H"),  # NaN
         (lambda: bevflow.warp(VOL, np.zeros((3, 3))), "H"),  # singular
         (lambda: bevflow.flow(np.where(np.eye(3) > 0, np.inf, 0.0), (4, 4)), "H"),  # inf
+        (lambda: bevflow.flow(np.zeros((3, 3)), (4, 4)), "H"),  # singular, as for warp
         (lambda: bevflow.flow(np.eye(3), (4,)), "shape"),
         (lambda: bevflow.find_homography(POINTS[:3], POINTS[:3]), "src_pts"),  # < 4 points
         (lambda: bevflow.find_homography(POINTS, POINTS[:5]), "dst_pts"),  # mismatched

@@ -295,3 +295,29 @@ def test_bad_device_names_raise_input_errors() -> None:
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA"):
             _default_device("cuda")
+
+
+def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> None:
+    from fsfnet.config import FSFNetConfig
+
+    data = FSFNetConfig.preset("tiny").to_dict()
+    for part, keys in {
+        "predictor": ("ego_align", "voxel_loss", "voxel_crop", "decode"),
+        "fusion": ("vq_input",),
+        "planning": ("extrapolation",),
+        "train": ("predictor_copy_lr_scale",),
+    }.items():
+        for key in keys:
+            del data[part][key]
+    old = FSFNetConfig.from_dict(data)
+    assert (old.predictor.ego_align, old.predictor.voxel_loss, old.predictor.decode) == (
+        False,
+        0.0,
+        "argmax",
+    )
+    assert old.fusion.vq_input and old.planning.extrapolation == "constant-velocity"
+    assert old.train.predictor_copy_lr_scale == 1.0
+    # the presets use the new forms
+    tiny = FSFNetConfig.preset("tiny")
+    assert tiny.predictor.ego_align and tiny.planning.extrapolation == "constant-acceleration"
+    assert not FSFNetConfig.preset("paper").predictor.ego_align  # the paper's predictor

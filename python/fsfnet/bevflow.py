@@ -187,7 +187,7 @@ def flow(H: ArrayLike, shape: Sequence[int]) -> np.ndarray:
     """BEV scene flow ``H p - p`` (paper Eq. 3) on a grid.
 
     Args:
-        H: float64 ``(3, 3)`` homography.
+        H: float64 ``(3, 3)`` invertible homography (a singular one raises, as in :func:`warp`).
         shape: the grid, ``(X, Y)`` or ``(X, Y, Z)``.
 
     Returns:

@@ -126,9 +126,10 @@ pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
 }
 
 /// BEV flow `H p - p` on an `(X, Y)` grid as `(X, Y, 2)` float32 with channels `(du, dv)`;
-/// cells that `h` sends to infinity get NaN.
+/// cells that `h` sends to infinity get NaN. A singular `h` is refused, as [`warp`] refuses
+/// it: it is no motion of the plane (it would give NaN or a collapse everywhere).
 pub fn flow(h: &Homography, rows: usize, cols: usize) -> Result<Vec<f32>> {
-    crate::homography::check_finite("H", h)?;
+    inverse_unscaled("H", h)?;
     let mut out = Vec::with_capacity(rows * cols * 2);
     for v in 0..rows {
         for u in 0..cols {
@@ -241,5 +242,9 @@ mod tests {
     fn singular_homography_is_rejected() {
         let grid = Grid::new("vol", 2, 2, 1).unwrap();
         assert!(warp(&[0; 4], grid, &Homography::zeros()).is_err());
+        assert!(flow(&Homography::zeros(), 2, 2).is_err());
+        // rows 0 and 1 dependent: a collapse onto a line
+        let rank_two = Homography::new(1.0, 2.0, 0.0, 2.0, 4.0, 0.0, 0.0, 0.0, 1.0);
+        assert!(flow(&rank_two, 2, 2).is_err());
     }
 }

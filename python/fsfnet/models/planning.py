@@ -34,16 +34,25 @@ class PlanningConfig:
     position_scale: float = 10.0  # metres per unit when positions enter the network
     # The extrapolation the head corrects (its untrained output): "constant-acceleration"
     # (the last displacement and its last change kept; half the L2 of constant velocity on
-    # the synthetic drives, which brake and accelerate) or "constant-velocity".
-    extrapolation: str = "constant-acceleration"
+    # the synthetic drives, which brake and accelerate; both presets) or "constant-velocity"
+    # (the default of the field, so that a checkpoint written before it existed reads as
+    # what it was trained with).
+    extrapolation: str = "constant-velocity"
 
     @classmethod
     def paper(cls) -> PlanningConfig:
-        return cls()
+        return cls(extrapolation="constant-acceleration")
 
     @classmethod
     def tiny(cls) -> PlanningConfig:
-        return cls(feature_dim=16, d_model=64, heads=4, layers=1, pool=4)
+        return cls(
+            feature_dim=16,
+            d_model=64,
+            heads=4,
+            layers=1,
+            pool=4,
+            extrapolation="constant-acceleration",
+        )
 
 
 def constant_velocity(history_traj: Tensor, steps: int) -> Tensor:

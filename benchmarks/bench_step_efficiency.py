@@ -1,0 +1,144 @@
+"""How much of the CPU's matrix speed each learned part uses (not a test; prints a report).
+
+For every training stage (one optimizer step, forward + backward, the stage's own inputs as
+the trainer builds them) and for inference (``FSFNet.forecast`` on one sequence), at the
+demo's shapes (``tiny``, 64 x 64 x 16) and at the paper's (``paper``, 200 x 200 x 16):
+milliseconds, GFLOP counted by ``torch.utils.flop_counter.FlopCounterMode`` (matrix products
+and convolutions; element-wise work is not counted), and the resulting GFLOP/s as a share of
+single-thread float32 ``torch.mm`` at 512 x 512 measured in the same process, the speed the
+machine reaches on the arithmetic that dominates these models.
+
+Usage::
+
+    python benchmarks/bench_step_efficiency.py                 # tiny and paper (~5 min)
+    python benchmarks/bench_step_efficiency.py --presets tiny
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from fsfnet.config import FSFNetConfig
+from fsfnet.models.fsfnet import FSFNet
+
+GRIDS = {"tiny": (64, 64, 16), "paper": (200, 200, 16)}
+STAGES = ("tokenizer", "predictor", "fusion")
+
+
+def sgemm_gflops(size: int = 512, repeats: int = 20) -> float:
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    seconds = _median(lambda: torch.mm(a, b), repeats)
+    return 2 * size**3 / seconds / 1e9
+
+
+def _median(function: Callable[[], object], repeats: int) -> float:
+    function()
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def _flops(function: Callable[[], object]) -> float:
+    counter = FlopCounterMode(display=False)
+    with counter:
+        function()
+    return counter.get_total_flops() / 1e9
+
+
+def measure(preset: str, data: Path, repeats: int, peak: float) -> list[tuple[str, ...]]:
+    from fsfnet.data.loader import collate
+    from fsfnet.data.occ3d import OccWindows
+    from fsfnet.train.stages import STAGE_TYPES
+
+    grid = GRIDS[preset]
+    cfg = FSFNetConfig.preset(preset).override([f"data.grid={list(grid)}"])
+    model = FSFNet(cfg)
+    windows = OccWindows(data, "train", grid=grid)
+    batch = collate([windows[i] for i in range(cfg.train.batch_size)])
+    rows = []
+    for name in STAGES:
+        stage = STAGE_TYPES[name](model, torch.device("cpu"))
+        module = stage.module.train()
+        params = [p for p in module.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(params, lr=1e-5)
+        inputs = stage.inputs(batch)  # fills the stage's caches, as after the first epoch
+
+        def step(module=module, optimizer=optimizer, stage=stage) -> None:
+            _, losses = module(**stage.inputs(batch))
+            optimizer.zero_grad()
+            losses["loss"].backward()
+            optimizer.step()
+
+        del inputs
+        seconds = _median(step, repeats)
+        gflop = _flops(step)
+        rows.append(
+            _row(preset, f"train {name} (batch {cfg.train.batch_size})", seconds, gflop, peak)
+        )
+    model.eval()
+    history = windows[0]["history"]
+    seconds = _median(lambda: model.forecast(history), repeats)
+    gflop = _flops(lambda: model.forecast(history))
+    rows.append(_row(preset, "FSFNet.forecast (1 sequence)", seconds, gflop, peak))
+    return rows
+
+
+def _row(preset: str, what: str, seconds: float, gflop: float, peak: float) -> tuple[str, ...]:
+    rate = gflop / seconds
+    return (
+        preset,
+        what,
+        f"{seconds * 1e3:.0f}",
+        f"{gflop:.2f}",
+        f"{rate:.1f}",
+        f"{rate / peak:.1%}",
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=list(GRIDS))
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    from fsfnet.data.synth import generate
+
+    peak = sgemm_gflops()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fsfnet-bench-steps-") as tmp:
+        for preset in args.presets:
+            data = generate(
+                Path(tmp) / preset,
+                scenes=2,
+                frames=9,
+                seed=0,
+                grid=GRIDS[preset],
+                split_val=1,
+                progress=False,
+            )
+            rows += measure(preset, data, args.repeats, peak)
+    print(
+        f"\nsingle-thread float32 torch.mm 512 x 512: {peak:.1f} GFLOP/s "
+        f"({args.threads} torch thread(s) for the rows)\n"
+    )
+    print("| preset | what | ms | GFLOP | GFLOP/s | share of sgemm |")
+    print("|---|---|---|---|---|---|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+
+
+if __name__ == "__main__":
+    main()
