@@ -304,7 +304,7 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
     for part, keys in {
         "predictor": ("ego_align", "voxel_loss", "voxel_crop", "decode"),
         "fusion": ("vq_input",),
-        "planning": ("extrapolation",),
+        "planning": ("extrapolation", "correction_speed"),
         "train": ("predictor_copy_lr_scale",),
     }.items():
         for key in keys:
@@ -316,6 +316,7 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
         "argmax",
     )
     assert old.fusion.vq_input and old.planning.extrapolation == "constant-velocity"
+    assert old.planning.correction_speed == 0.0
     assert old.train.predictor_copy_lr_scale == 1.0
     # the presets use the new forms
     tiny = FSFNetConfig.preset("tiny")

@@ -55,6 +55,26 @@ def test_untrained_head_is_its_extrapolation() -> None:
         PlanningHead(dataclasses.replace(head.cfg, extrapolation="magic"))
 
 
+def test_an_ego_standing_still_keeps_standing() -> None:
+    head = _head()
+    assert head.cfg.correction_speed == 0.5
+    torch.nn.init.normal_(head.out.weight, std=0.1)
+    torch.nn.init.normal_(head.out.bias, std=0.1)  # a trained-looking offset
+    features = torch.randn(3, 2, head.cfg.feature_dim, 8, 8)
+    history = torch.cat(
+        [_straight_history(1, 0.0), _straight_history(1, 0.25), _straight_history(1, 2.0)]
+    )
+    traj, _ = head(features, history)
+    base = constant_acceleration(history, 2)
+    assert torch.allclose(traj[0], base[0])  # still: no correction
+    free = PlanningHead(dataclasses.replace(head.cfg, correction_speed=0.0))
+    free.load_state_dict(head.state_dict())
+    full, _ = free(features, history)
+    assert not torch.allclose(full[0], base[0])  # the offset the gate removes
+    torch.testing.assert_close(traj[1] - base[1], 0.5 * (full[1] - base[1]))  # 0.25 of 0.5 m
+    torch.testing.assert_close(traj[2], full[2])  # at speed: the whole correction
+
+
 def test_loss_and_gradients_reach_features_and_every_parameter() -> None:
     head = _head(1)
     torch.nn.init.normal_(head.out.weight, std=0.1)  # open the path through the decoder

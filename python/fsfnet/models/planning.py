@@ -38,10 +38,15 @@ class PlanningConfig:
     # (the default of the field, so that a checkpoint written before it existed reads as
     # what it was trained with).
     extrapolation: str = "constant-velocity"
+    # The head's correction is scaled by min(1, speed / this) with speed the last history
+    # displacement (metres per frame): an ego standing still keeps standing unless its
+    # extrapolation moves it, where an unscaled head added a learned offset of 10-20 cm that
+    # turned the ego box across the lane (both presets: 0.5 m per frame, 1 m/s). 0: off.
+    correction_speed: float = 0.0
 
     @classmethod
     def paper(cls) -> PlanningConfig:
-        return cls(extrapolation="constant-acceleration")
+        return cls(extrapolation="constant-acceleration", correction_speed=0.5)
 
     @classmethod
     def tiny(cls) -> PlanningConfig:
@@ -52,6 +57,7 @@ class PlanningConfig:
             layers=1,
             pool=4,
             extrapolation="constant-acceleration",
+            correction_speed=0.5,
         )
 
 
@@ -175,7 +181,13 @@ class PlanningHead(nn.Module):
         for layer in self.layers:
             queries = layer(queries, memory)
         base = EXTRAPOLATIONS[self.cfg.extrapolation](history_traj, f)
-        traj = base + self.out(self.norm(queries)) * scale
+        correction = self.out(self.norm(queries)) * scale  # (B, F, 2)
+        if self.cfg.correction_speed > 0 and h >= 2:
+            speed = (history_traj[:, -1] - history_traj[:, -2]).norm(dim=-1)  # (B,)
+            correction = (
+                correction * (speed / self.cfg.correction_speed).clamp(max=1.0)[:, None, None]
+            )
+        traj = base + correction
 
         if target_traj is None:
             return traj, {}
