@@ -17,15 +17,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from bench_train import _median_seconds
 from fsfnet.config import FSFNetConfig
 from fsfnet.models.fsfnet import FSFNet
 
@@ -35,18 +34,8 @@ STAGES = ("tokenizer", "predictor", "fusion")
 
 def sgemm_gflops(size: int = 512, repeats: int = 20) -> float:
     a, b = torch.randn(size, size), torch.randn(size, size)
-    seconds = _median(lambda: torch.mm(a, b), repeats)
+    seconds = _median_seconds(lambda: torch.mm(a, b), repeats)
     return 2 * size**3 / seconds / 1e9
-
-
-def _median(function: Callable[[], object], repeats: int) -> float:
-    function()
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - started)
-    return statistics.median(times)
 
 
 def _flops(function: Callable[[], object]) -> float:
@@ -81,14 +70,14 @@ def measure(preset: str, data: Path, repeats: int, peak: float) -> list[tuple[st
             optimizer.step()
 
         del inputs
-        seconds = _median(step, repeats)
+        seconds = _median_seconds(step, repeats)
         gflop = _flops(step)
         rows.append(
             _row(preset, f"train {name} (batch {cfg.train.batch_size})", seconds, gflop, peak)
         )
     model.eval()
     history = windows[0]["history"]
-    seconds = _median(lambda: model.forecast(history), repeats)
+    seconds = _median_seconds(lambda: model.forecast(history), repeats)
     gflop = _flops(lambda: model.forecast(history))
     rows.append(_row(preset, "FSFNet.forecast (1 sequence)", seconds, gflop, peak))
     return rows

@@ -100,25 +100,37 @@ def render(boxes: np.ndarray, pose: np.ndarray, shape: tuple[int, int, int]) -> 
     return vol.reshape(rows, cols, levels)
 
 
+def random_boxes(
+    rng: np.random.Generator,
+    n: int,
+    x_range: tuple[float, float],
+    y_extent: float,
+    max_half_size: tuple[float, float],
+    levels: int,
+) -> np.ndarray:
+    """``n`` random boxes ``(cx, cy, half_length, half_width, yaw, top, label)`` for
+    :func:`render`: centres in ``x_range`` by ``+-y_extent`` metres."""
+    return np.stack(
+        [
+            rng.uniform(*x_range, n),
+            rng.uniform(-y_extent, y_extent, n),
+            rng.uniform(0.8, max_half_size[0], n),
+            rng.uniform(0.8, max_half_size[1], n),
+            rng.uniform(-np.pi, np.pi, n),
+            rng.integers(2, levels, n),
+            rng.choice([1, 4, 10, 15, 16], n),
+        ],
+        axis=1,
+    )
+
+
 def drive(
     seed: int, frames: int, shape: tuple[int, int, int] = (200, 200, 16)
 ) -> tuple[np.ndarray, np.ndarray]:
     """Frames `(T, X, Y, Z)` of a drive through random boxes and the true grid homographies."""
     rng = np.random.default_rng(seed)
     extent = shape[0] * VOXEL
-    n = 60
-    boxes = np.stack(
-        [
-            rng.uniform(-extent, extent, n),
-            rng.uniform(-extent, extent, n),
-            rng.uniform(0.8, 6.0, n),
-            rng.uniform(0.8, 4.0, n),
-            rng.uniform(-np.pi, np.pi, n),
-            rng.integers(2, shape[2], n),
-            rng.choice([1, 4, 10, 15, 16], n),
-        ],
-        axis=1,
-    )
+    boxes = random_boxes(rng, 60, (-extent, extent), extent, (6.0, 4.0), shape[2])
     speed, yaw_rate = rng.uniform(3.0, 12.0), rng.uniform(-0.3, 0.3)
     poses, x, y, yaw = [], 0.0, 0.0, 0.0
     for _ in range(frames):

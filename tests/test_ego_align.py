@@ -7,7 +7,7 @@ import numpy as np
 from fsfnet import bevflow
 from fsfnet.geometry import yaw_pose
 from fsfnet.models.ego_align import align_history, alignment_homographies
-from test_bevflow import VOXEL, drive, render
+from test_bevflow import VOXEL, drive, random_boxes, render
 
 SHAPE = (64, 64, 16)
 
@@ -64,20 +64,8 @@ def _constant_drive(seed: int, yaw_rate: float) -> np.ndarray:
     """Seven frames of a drive through random boxes at 3 cells per frame, turning by
     ``yaw_rate`` radians per frame."""
     rng = np.random.default_rng(seed)
-    n = 40
     extent = SHAPE[0] * VOXEL
-    boxes = np.stack(
-        [
-            rng.uniform(-extent, 2 * extent, n),
-            rng.uniform(-extent, extent, n),
-            rng.uniform(0.8, 3.0, n),
-            rng.uniform(0.8, 2.0, n),
-            rng.uniform(-np.pi, np.pi, n),
-            rng.integers(2, SHAPE[2], n),
-            rng.choice([1, 4, 10, 15, 16], n),
-        ],
-        axis=1,
-    )
+    boxes = random_boxes(rng, 40, (-extent, 2 * extent), extent, (3.0, 2.0), SHAPE[2])
     step = 1.2  # metres per frame: 3 cells
     poses, x, y, yaw = [], 0.0, 0.0, 0.0
     for _ in range(7):

@@ -16,8 +16,8 @@ warp brings in from outside the grid, which nothing in the history has seen, kee
 frame itself shows at that cell (Copy-Paste's guess; free would say "nothing there", which
 is rarely true of the road ahead). So the last frame seen from future frame ``k`` is the
 BEV-flow forecast of step ``k`` wherever that forecast knows something, and Copy-Paste
-elsewhere; the predictor learns what that gets wrong: the cells that enter the grid, objects
-that move on their own, and the drift of an extrapolated turn.
+elsewhere; what is left for the predictor to learn is what that gets wrong: the cells that
+enter the grid, objects that move on their own, and the drift of an extrapolated turn.
 
 Dimension letters: ``b`` batch, ``f`` future frames, ``t`` history frames, ``x y z`` grid.
 """
