@@ -312,8 +312,7 @@ class VQMamba(nn.Module):
     def latents_of(self, logits: Tensor) -> Tensor:
         """Predictor logits ``(b, F, K, h, w)`` -> code vectors ``(b, F, h, w, c)``."""
         if self.predictor.cfg.decode == "expected":
-            codebook = self.tokenizer.quantizer.codebook.detach().float()
-            return torch.einsum("bfkhw,kc->bfhwc", logits.float().softmax(2), codebook)
+            return expected_embedding(self.tokenizer, logits)
         return self.tokenizer.quantizer.lookup(logits.argmax(2))
 
     @torch.no_grad()
@@ -327,6 +326,13 @@ class VQMamba(nn.Module):
         return self.tokenizer.decode_latents(self.forecast_latents(history)).argmax(2)
 
 
+def expected_embedding(tokenizer: Tokenizer, logits: Tensor) -> Tensor:
+    """The code vector ``(b, F, h, w, c)`` expected under the softmax of predictor logits
+    ``(b, F, K, h, w)`` over the (fixed) codebook of ``tokenizer``."""
+    codebook = tokenizer.quantizer.codebook.detach().float()  # (K, c)
+    return torch.einsum("bfkhw,kc->bfhwc", logits.float().softmax(2), codebook)
+
+
 def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int) -> Tensor:
     """Cross-entropy of ``future`` labels ``(b, F, x, y, z)`` against the decoding of the
     expected code embedding of ``logits (b, F, K, h, w)``, on one random window of
@@ -337,9 +343,7 @@ def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int
     crop_h, crop_w = min(crop, h), min(crop, w)
     top = int(torch.randint(h - crop_h + 1, (1,)))
     left = int(torch.randint(w - crop_w + 1, (1,)))
-    window = logits[..., top : top + crop_h, left : left + crop_w].float().softmax(2)
-    codebook = tokenizer.quantizer.codebook.detach().float()  # (K, c)
-    expected = torch.einsum("bfkhw,kc->bfhwc", window, codebook)
+    expected = expected_embedding(tokenizer, logits[..., top : top + crop_h, left : left + crop_w])
     grid = (crop_h * factor, crop_w * factor, tokenizer.cfg.height)
     decoded = tokenizer._decode_latents(expected, grid)  # (b, F, x, y, z, 18)
     rows = slice(top * factor, (top + crop_h) * factor)
