@@ -471,6 +471,10 @@ POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
         ),
         (lambda: bevflow.forecast(HISTORY, steps=1, ego_motion=np.zeros((1, 3, 3))), "ego_motion"),
         (lambda: bevflow.forecast(HISTORY, threads=0), "threads"),
+        (lambda: bevflow.forecast(HISTORY, threads=100_000), "threads"),
+        (lambda: bevflow.forecast(np.stack([HISTORY] * 2), threads=100_000), "threads"),
+        (lambda: bevflow.forecast(HISTORY, motion=None), "motion"),  # type: ignore[arg-type]
+        (lambda: bevflow.forecast(HISTORY, model=None), "model"),  # type: ignore[arg-type]
     ],
 )
 def test_bad_input_raises_a_named_input_error(call, argument: str) -> None:  # type: ignore[no-untyped-def]
@@ -485,6 +489,34 @@ def test_a_bad_sequence_of_a_batch_is_named() -> None:
     for threads in (1, 2):
         with pytest.raises(InputError, match=r"^history: sequence 1: expected labels"):
             bevflow.forecast(batch, threads=threads)
+
+
+def test_memory_no_input_can_have_is_an_error_not_an_abort() -> None:
+    with pytest.raises(InputError, match="more memory than can be allocated"):
+        bevflow.flow(np.eye(3), (10**6, 10**6))
+    huge = np.broadcast_to(VOL[:1, :1, :1], (10**5, 10**4, 10**4, VOL.shape[2]))  # no memory
+    for call in (bevflow.height_map, lambda v: bevflow.warp(v, np.eye(3))):
+        with pytest.raises(MemoryError, match="not enough memory"):
+            call(huge)
+    history = np.broadcast_to(HISTORY[:, :1, :1], (2, 3, 10**5, 10**5, HISTORY.shape[3]))
+    with pytest.raises(MemoryError):
+        bevflow.forecast(history)
+
+
+def test_thread_counts_share_one_pool() -> None:
+    def os_threads() -> int:
+        status = Path("/proc/self/status").read_text()
+        return int(status.split("Threads:")[1].split()[0])
+
+    if not Path("/proc/self/status").exists():
+        pytest.skip("counts OS threads through /proc")
+    batch = np.stack([HISTORY] * 3)
+    bevflow.forecast(batch, threads=2)
+    before = os_threads()
+    for threads in (2, 3, 4, 3, 4):  # at most 4 per core: allowed on any machine
+        bevflow.forecast(batch, threads=threads)
+    # one pool lives at a time: at most the largest count more, not the sum of all
+    assert os_threads() - before <= 4
 
 
 def test_input_error_is_a_value_error() -> None:

@@ -185,6 +185,7 @@ def test_eval_command_end_to_end(dataset: Path, tmp_path: Path) -> None:
     assert main(argv) == 0
     # an --out that cannot be a folder fails at once, not after the evaluation
     assert main([*argv[:-6], "--out", str(out / "results.json" / "x")]) == 2
+    assert main([*argv[:-4], "--vis", "-1"]) == 2
     document = json.loads((out / "results.json").read_text())
     assert document["protocol"] == "occworld"
     assert (document["history"], document["future"]) == (4, 4)

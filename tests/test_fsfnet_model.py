@@ -173,6 +173,8 @@ def test_bad_input_is_refused() -> None:
         model.forecast(history[0, 0])
     with pytest.raises(InputError, match="4 frames"):
         model.forecast(history[:, :3])
+    with pytest.raises(InputError, match="the batch is empty"):
+        model.forecast(history[:0])
     with pytest.raises(InputError, match="grid"):
         model.forecast(history[..., :8])
     with pytest.raises(InputError, match=r"0\.\.17"):

@@ -183,6 +183,36 @@ def test_corrupt_files_are_named(tmp_path: Path) -> None:
         OccWindows(tmp_path, "train", grid=GRID)
 
 
+def test_frames_out_of_time_order_or_repeated_are_refused(tmp_path: Path) -> None:
+    infos = write_dataset(tmp_path, {"scene-a": 6, "scene-b": 6})
+    pkl = tmp_path / info_file_name("train")
+    for t, frame in enumerate(infos["scene-b"]):
+        frame["timestamp"] = 1_000_000 + 500_000 * t
+
+    def rewrite(scene_b: list[dict]) -> None:
+        with open(pkl, "wb") as handle:
+            pickle.dump({"infos": {"scene-a": infos["scene-a"], "scene-b": scene_b}}, handle)
+
+    rewrite(infos["scene-b"])
+    assert len(OccWindows(tmp_path, "train", history=2, future=1, grid=GRID)) == 8
+    rewrite(infos["scene-b"][::-1])
+    with pytest.raises(DataError, match="scene 'scene-b' is not in time order: frame 1"):
+        OccWindows(tmp_path, "train", history=2, future=1, grid=GRID)
+    rewrite([*infos["scene-b"][:3], infos["scene-b"][2], *infos["scene-b"][3:]])
+    with pytest.raises(DataError, match="scene 'scene-b' lists frame 'scene-b-tok002' more"):
+        OccWindows(tmp_path, "train", history=2, future=1, grid=GRID)
+
+
+def test_a_folder_or_random_bytes_as_labels_are_named_for_what_they_are(tmp_path: Path) -> None:
+    write_dataset(tmp_path, {"scene-a": 2})
+    with pytest.raises(DataError, match="is a folder"):
+        load_labels(tmp_path / "gts", GRID)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(np.random.default_rng(0).bytes(512))
+    with pytest.raises(DataError, match=r"junk\.npz is not an \.npz archive"):
+        load_labels(junk, GRID)
+
+
 def test_bad_arguments_and_empty_splits(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="gts"):
         OccWindows(tmp_path, "train", grid=GRID)

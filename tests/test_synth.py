@@ -97,16 +97,34 @@ def test_a_test_split_follows_val_and_is_written_only_when_asked(tmp_path: Path)
     }
     generate(tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False)
     assert not (tmp_path / "n" / info_file_name("test")).exists()
-    # written again without a test split: the old one, whose scenes are now val, is gone
-    generate(tmp_path / "t", scenes=4, frames=2, seed=1, grid=SMALL, split_val=1, progress=False)
+    # a second dataset into the same folder is refused: two datasets never mix
+    with pytest.raises(InputError, match="already holds a dataset"):
+        generate(tmp_path / "t", scenes=2, frames=3, seed=1, grid=(8, 8, 4), progress=False)
+    # overwrite replaces it whole: without a test split, the old one (whose scenes are now
+    # val) is gone, and no frame of the old dataset is left in gts/
+    old_frames = set((tmp_path / "t" / "gts").rglob("labels.npz"))
+    generate(
+        tmp_path / "t",
+        scenes=4,
+        frames=2,
+        seed=2,
+        grid=SMALL,
+        split_val=1,
+        progress=False,
+        overwrite=True,
+    )
     assert not (tmp_path / "t" / info_file_name("test")).exists()
+    new_frames = set((tmp_path / "t" / "gts").rglob("labels.npz"))
+    assert len(new_frames) == 8 and not new_frames & old_frames
     # a folder holding another dataset's pickles is refused before anything is written
     foreign = tmp_path / "n" / info_file_name("val")
     with open(foreign, "wb") as handle:
         pickle.dump({"infos": {}, "metadata": {"version": "someone else's"}}, handle)
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "n").rglob("*") if p.is_file()}
     with pytest.raises(InputError, match="not from fsfnet synth"):
-        generate(tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False)
+        generate(
+            tmp_path / "n", scenes=2, frames=2, seed=1, grid=SMALL, progress=False, overwrite=True
+        )
     after = {p: p.stat().st_mtime_ns for p in (tmp_path / "n").rglob("*") if p.is_file()}
     assert after == before
 
@@ -118,6 +136,8 @@ def test_bad_arguments() -> None:
         generate("/nonexistent", scenes=1, frames=2, colour="red")
     with pytest.raises(InputError, match="flicker"):
         generate("/nonexistent", scenes=1, frames=2, flicker=2.0)
+    with pytest.raises(InputError, match=r"at most 1024 x 1024 x 64 voxels"):
+        generate("/nonexistent", scenes=1, frames=2, grid=(32, 32, 300))
 
 
 def test_every_class_appears_and_most_voxels_are_free() -> None:

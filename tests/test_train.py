@@ -223,14 +223,17 @@ def test_resume_continues_the_step_count_exactly(dataset: Path, tmp_path: Path) 
     assert uninterrupted["step"] == 2
     # as if the run had died during epoch 2: its last checkpoint is the one of epoch 1
     shutil.copy(stage / "epoch-001.pt", stage / "last.pt")
+    (stage / "epoch-002.pt").unlink()
     halfway = load_checkpoint(stage / "epoch-001.pt")["model"]
-    lines_before = len(_log(out))
     assert main([*args, "--resume"]) == 0
     resumed = load_checkpoint(stage / "last.pt")
     assert (resumed["step"], resumed["epoch"]) == (2, 2)
-    new = _log(out)[lines_before:]
-    assert new[0] == {**new[0], "event": "resume", "stage": "tokenizer", "step": 1}
-    assert [r["step"] for r in new if r.get("split") == "train"] == [2]
+    log = _log(out)
+    events = [r for r in log if "event" in r]
+    assert events == [{**events[0], "event": "resume", "stage": "tokenizer", "step": 1}]
+    # the log says each step once: the lines of the steps trained again were replaced
+    steps = [(r["split"], r["step"]) for r in log if "split" in r]
+    assert sorted(steps) == sorted(set(steps)) and ("train", 2) in steps
     # CPU kernels are not bit-reproducible (threaded reductions: two fresh runs differ by
     # ~1e-5), so "the same run" means far closer than the last epoch's own change
     final = uninterrupted["model"]
@@ -287,6 +290,13 @@ def test_bad_training_settings_are_input_errors(
     assert main([*args, "--set", "train.schedule=linear"]) == 2
     assert "train.schedule" in capsys.readouterr().err
     assert main([*args, "--set", "train.nonsense=1"]) == 2
+    for field in ("train.seed=100000000000000000000000", "train.tokenizer_steps=10000000000"):
+        assert main([*args, "--set", field]) == 2
+        assert field.split("=")[0] in capsys.readouterr().err
+    config = tmp_path / "latin1.json"
+    config.write_bytes(b"\xff\xfe{}")
+    assert main([*args, "--config", str(config)]) == 2
+    assert "cannot read config file" in capsys.readouterr().err
 
 
 def test_only_weight_matrices_decay() -> None:

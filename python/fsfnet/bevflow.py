@@ -88,6 +88,13 @@ def _count(value: object, name: str, minimum: int) -> int:
     return int(value)
 
 
+def _name(value: object, name: str) -> str:
+    """A string option (the engine says which values it takes)."""
+    if not isinstance(value, str):
+        raise InputError(f"{name}: expected a string, got {value!r}")
+    return value
+
+
 def _positive(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise InputError(f"{name}: expected a number > 0, got {value!r}")
@@ -179,7 +186,7 @@ def estimate_homography(
         _uint8(h1, "h1", form),
         ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
         seed=_count(seed, "seed", 0),
-        model=model,
+        model=_name(model, "model"),
     )
 
 
@@ -296,10 +303,10 @@ def forecast(
     return _bevflow.forecast(
         labels,
         steps=steps,
-        motion=motion,
+        motion=_name(motion, "motion"),
         ego_motion=homographies,
         ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
         seed=_count(seed, "seed", 0),
         threads=None if threads is None else _count(threads, "threads", 1),
-        model=model,
+        model=_name(model, "model"),
     )

@@ -66,7 +66,7 @@ class FSFNetConfig:
     def load(cls, path: str | Path) -> FSFNetConfig:
         try:
             data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as err:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise InputError(f"cannot read config file {path}: {err}") from err
         return cls.from_dict(data)
 

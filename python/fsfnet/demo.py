@@ -69,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also train the no-vq fusion (VQ-Mamba's input held constant) for as long as the "
         "main fusion, after it, and report it beside FSF-Net (adds that time to the demo)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the model and results of an earlier demo in --out (default: refuse; "
+        "its synthetic data is reused either way when it matches)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pictures", type=int, default=2, help="samples to draw")
     parser.add_argument(
@@ -99,13 +105,16 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     budget = args.minutes * 60.0
     out: Path = args.out
+    cfg = _config(args)
+    _check_earlier_run(out, args.overwrite)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
 
-    cfg = _config(args)
     data = _ensure_data(out / "data", cfg.data.grid, args)
     print(f"data: {data} ({time.perf_counter() - started:.0f} s)")
 
-    trained = _train(cfg, data, out / "train", args.device, budget - _elapsed(started), budget)
+    trained = _train(
+        cfg, data, out / "train", args.device, budget - _elapsed(started), budget, args.overwrite
+    )
     checkpoint = trained["fusion"].best
     print(f"training done ({time.perf_counter() - started:.0f} s); model: {checkpoint}")
     assert checkpoint is not None
@@ -115,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     ablation = None
     if args.ablation:
         seconds = STAGE_SHARES["fusion"] * _train_seconds(budget, budget)
-        ablation = _train_no_vq(cfg, data, out / "train", args.device, seconds)
+        ablation = _train_no_vq(cfg, data, out / "train", args.device, seconds, args.overwrite)
         print(f"no-vq fusion trained ({time.perf_counter() - started:.0f} s); model: {ablation}")
     results = _evaluate(cfg, data, out, checkpoint, args, ablation)
     print(
@@ -136,6 +145,29 @@ def run(args: argparse.Namespace) -> int:
         f"--checkpoint {checkpoint}"
     )
     return 0
+
+
+def _check_earlier_run(out: Path, overwrite: bool) -> None:
+    """Refuse to replace an earlier demo's model or results unless ``overwrite``; with it,
+    clear the pictures (the stage folders are emptied by the training, results rewritten)."""
+    from fsfnet.errors import InputError
+    from fsfnet.train.config import STAGES
+    from fsfnet.train.stages import stage_files
+
+    folders = [out / "train" / s for s in STAGES] + [out / "train" / "no-vq" / "fusion"]
+    earlier = [p for p in (out / "results.json",) if p.is_file()]
+    earlier += [p for folder in folders for p in stage_files(folder)]
+    if not earlier:
+        return
+    if not overwrite:
+        raise InputError(
+            f"{out} holds an earlier demo's model and results ({earlier[0]}): --overwrite "
+            "replaces them (its synthetic data is reused when it matches), or pick another --out"
+        )
+    pictures = out / "pictures"
+    if pictures.is_dir():
+        for picture in pictures.glob("*.png"):
+            picture.unlink()
 
 
 def _elapsed(started: float) -> float:
@@ -167,6 +199,7 @@ def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespac
     if marker.is_file() and marker.read_text() == wanted:
         return root
     print(f"generating a synthetic dataset into {root} ...")
+    marker.unlink(missing_ok=True)  # written again only once the dataset is complete
     generate(
         root,
         scenes=args.train_scenes + args.val_scenes + args.test_scenes,
@@ -175,13 +208,20 @@ def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespac
         grid=grid,
         split_val=args.val_scenes,
         split_test=args.test_scenes,
+        overwrite=True,  # the demo's own folder: a dataset of other settings is replaced whole
     )
     marker.write_text(wanted)
     return root
 
 
 def _train(
-    cfg: FSFNetConfig, data: Path, out: Path, device: str, left_s: float, budget_s: float
+    cfg: FSFNetConfig,
+    data: Path,
+    out: Path,
+    device: str,
+    left_s: float,
+    budget_s: float,
+    overwrite: bool,
 ) -> dict[str, FitResult]:
     from fsfnet.train.distributed import init_distributed
     from fsfnet.train.stages import StageRun, run_stages
@@ -194,14 +234,16 @@ def _train(
         + ", ".join(f"{s} {t:.0f} s" for s, t in limits.items())
         + f" on {ctx.device}"
     )
-    return run_stages(cfg, StageRun(data, out, time_limits=limits), ctx)
+    return run_stages(cfg, StageRun(data, out, overwrite=overwrite, time_limits=limits), ctx)
 
 
 def _train_seconds(left_s: float, budget_s: float) -> float:
     return max(1.0, min(left_s - 0.08 * budget_s, TRAIN_SHARE * budget_s))
 
 
-def _train_no_vq(cfg: FSFNetConfig, data: Path, out: Path, device: str, seconds: float) -> Path:
+def _train_no_vq(
+    cfg: FSFNetConfig, data: Path, out: Path, device: str, seconds: float, overwrite: bool
+) -> Path:
     """The no-vq ablation: the fusion stage again, from the same predictor checkpoint, with
     VQ-Mamba's input held constant; into ``out/no-vq/fusion``. Returns its best checkpoint."""
     import dataclasses
@@ -214,6 +256,7 @@ def _train_no_vq(cfg: FSFNetConfig, data: Path, out: Path, device: str, seconds:
         data,
         out / "no-vq",
         stages=("fusion",),
+        overwrite=overwrite,
         time_limits={"fusion": seconds},
         start=out / "predictor" / "best.pt",
     )

@@ -32,10 +32,39 @@ impl std::error::Error for InputError {}
 /// Result of every fallible engine function.
 pub type Result<T> = std::result::Result<T, InputError>;
 
+/// A vector of `len` copies of `value` (`None`: a size that overflowed), or an error naming
+/// `argument` where the memory cannot be had: no input may abort the process.
+pub fn filled_vec<T: Clone>(
+    argument: &'static str,
+    len: Option<usize>,
+    value: T,
+) -> Result<Vec<T>> {
+    let too_large = |len: String| {
+        InputError::new(
+            argument,
+            format!("the result needs {len} elements, more memory than can be allocated"),
+        )
+    };
+    let len = len.ok_or_else(|| too_large("more than usize::MAX".into()))?;
+    let mut out = Vec::new();
+    out.try_reserve_exact(len)
+        .map_err(|_| too_large(len.to_string()))?;
+    out.resize(len, value);
+    Ok(out)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_impossible_buffer_is_an_error_not_an_abort() {
+        let e = filled_vec("shape", Some(usize::MAX / 2), 0u8).unwrap_err();
+        assert_eq!(e.argument, "shape");
+        assert!(filled_vec("shape", None, 0u8).is_err());
+        assert_eq!(filled_vec("shape", Some(3), 7u8).unwrap(), vec![7, 7, 7]);
+    }
 
     #[test]
     fn message_names_the_argument() {

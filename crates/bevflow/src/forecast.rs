@@ -55,7 +55,10 @@ pub fn forecast(
     ego: Option<&[Homography]>,
 ) -> Result<Vec<u8>> {
     check_forecast_input(history, batch, frames, grid, params, ego)?;
-    let mut out = vec![0u8; batch * params.steps * grid.voxels()];
+    let len = batch
+        .checked_mul(params.steps)
+        .and_then(|n| n.checked_mul(grid.voxels()));
+    let mut out = crate::error::filled_vec("history", len, 0u8)?;
     forecast_into(history, batch, frames, grid, params, ego, &mut out)?;
     Ok(out)
 }

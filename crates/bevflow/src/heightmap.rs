@@ -86,7 +86,7 @@ pub fn height_map_checked(vol: &[u8], grid: Grid) -> Option<Vec<u8>> {
 pub fn height_maps(vols: &[u8], grid: Grid) -> Result<Vec<u8>> {
     let frames = frame_count("vol", vols, grid)?;
     check_labels("vol", vols)?;
-    let mut out = vec![0u8; frames * grid.cells()];
+    let mut out = crate::error::filled_vec("vol", Some(frames * grid.cells()), 0u8)?;
     out.par_chunks_mut(grid.cells().max(1))
         .zip(vols.par_chunks(grid.voxels().max(1)))
         .for_each(|(map, vol)| map.copy_from_slice(&height_map_unchecked(vol, grid)));

@@ -2,8 +2,7 @@
 //! turn engine errors into `fsfnet.errors.InputError`.
 
 use std::borrow::Cow;
-use std::collections::HashMap;
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 
 use numpy::ndarray::{Array, Array2, IxDyn};
 use numpy::prelude::*;
@@ -58,14 +57,24 @@ fn borrow<'py, T: Element>(
 }
 
 /// The shape and the C-order contents of a borrowed array (copied unless C-contiguous:
-/// `as_slice` also accepts Fortran order, whose memory is not in C order).
-fn contents<'a, T: Element + Copy>(array: &'a PyReadonlyArrayDyn<'_, T>) -> Input<'a, T> {
+/// `as_slice` also accepts Fortran order, whose memory is not in C order). A copy too large
+/// for memory (a broadcast view, say) is a `MemoryError`, never an abort.
+fn contents<'a, T: Element + Copy>(array: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<Input<'a, T>> {
     let shape = array.shape().to_vec();
     let data = match array.as_slice() {
         Ok(slice) if array.is_c_contiguous() => Cow::Borrowed(slice),
-        _ => Cow::Owned(array.as_array().iter().copied().collect()),
+        _ => {
+            let mut copy = Vec::new();
+            copy.try_reserve_exact(array.len()).map_err(|_| {
+                pyo3::exceptions::PyMemoryError::new_err(format!(
+                    "cannot copy an array of shape {shape:?} into C order: not enough memory"
+                ))
+            })?;
+            copy.extend(array.as_array().iter().copied());
+            Cow::Owned(copy)
+        }
     };
-    Input { shape, data }
+    Ok(Input { shape, data })
 }
 
 /// The grid of the last three axes of `shape`, which must have at least `min_ndim` axes.
@@ -112,14 +121,31 @@ fn to_py<'py, T: Element>(
     Ok(array.into_pyarray(py))
 }
 
-/// A cached rayon pool of `threads` threads.
+/// At most this many threads per core: more only adds switching (and each pool's threads
+/// live as long as the pool).
+const THREADS_PER_CORE: usize = 4;
+
+/// A rayon pool of `threads` threads. One pool is kept, the last one asked for, so calls with
+/// ever other counts never pile up threads; `threads` is capped at a few per core.
 fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
-    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<rayon::ThreadPool>>>> = OnceLock::new();
-    let mut pools = POOLS
-        .get_or_init(|| Mutex::new(HashMap::new()))
+    static POOL: Mutex<Option<Arc<rayon::ThreadPool>>> = Mutex::new(None);
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cap = THREADS_PER_CORE * cores;
+    if threads > cap {
+        return Err(input_error(
+            "threads",
+            format!(
+                "expected at most {cap} ({THREADS_PER_CORE} per core of {cores}), got {threads}"
+            ),
+        ));
+    }
+    let mut cached = POOL
         .lock()
         .map_err(|_| pyo3::exceptions::PyRuntimeError::new_err("thread pool cache poisoned"))?;
-    if let Some(p) = pools.get(&threads) {
+    if let Some(p) = cached
+        .as_ref()
+        .filter(|p| p.current_num_threads() == threads)
+    {
         return Ok(Arc::clone(p));
     }
     let built = rayon::ThreadPoolBuilder::new()
@@ -127,8 +153,25 @@ fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
         .build()
         .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
     let built = Arc::new(built);
-    pools.insert(threads, Arc::clone(&built));
+    *cached = Some(Arc::clone(&built)); // the pool replaced ends when its last call does
     Ok(built)
+}
+
+/// `threads`, when given, is 1 to a few per core.
+fn check_threads(threads: Option<usize>) -> PyResult<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cap = THREADS_PER_CORE * cores;
+    match threads {
+        Some(0) => Err(input_error(
+            "threads",
+            "expected None or an integer >= 1, got 0",
+        )),
+        Some(n) if n > cap => Err(input_error(
+            "threads",
+            format!("expected at most {cap} ({THREADS_PER_CORE} per core of {cores}), got {n}"),
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// Runs `f` with the GIL released, on `threads` threads when given.
@@ -139,10 +182,6 @@ fn detached<T: Send>(
 ) -> PyResult<T> {
     match threads {
         None => Ok(py.detach(f)?),
-        Some(0) => Err(input_error(
-            "threads",
-            "expected None or an integer >= 1, got 0",
-        )),
         Some(n) => {
             let p = pool(n)?;
             Ok(py.detach(|| p.install(f))?)
@@ -158,7 +197,7 @@ fn height_map<'py>(
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     const FORM: &str = "a uint8 label array of shape (..., X, Y, Z)";
     let vol_array = borrow::<u8>(vol, "vol", FORM)?;
-    let input = contents(&vol_array);
+    let input = contents(&vol_array)?;
     let grid = grid_of(&input.shape, "vol", 3, FORM)?;
     let data = &input.data;
     let out = detached(py, None, || crate::height_maps(data, grid))?;
@@ -175,10 +214,10 @@ fn warp_volume<'py>(
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     const FORM: &str = "a uint8 label array of shape (..., X, Y, Z)";
     let vol_array = borrow::<u8>(vol, "vol", FORM)?;
-    let input = contents(&vol_array);
+    let input = contents(&vol_array)?;
     let grid = grid_of(&input.shape, "vol", 3, FORM)?;
     let h_array = borrow::<f64>(h, "H", "a (3, 3) float64 homography")?;
-    let h = homography_from(&contents(&h_array), "H")?;
+    let h = homography_from(&contents(&h_array)?, "H")?;
     let data = &input.data;
     let out = detached(py, None, || crate::warp(data, grid, &h))?;
     to_py(py, input.shape.clone(), out)
@@ -193,7 +232,7 @@ fn flow<'py>(
     cols: usize,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
     let h_array = borrow::<f64>(h, "H", "a (3, 3) float64 homography")?;
-    let h = homography_from(&contents(&h_array), "H")?;
+    let h = homography_from(&contents(&h_array)?, "H")?;
     if rows == 0 || cols == 0 {
         return Err(input_error(
             "shape",
@@ -237,9 +276,9 @@ fn find_homography<'py>(
 ) -> PyResult<HomographyAndMask<'py>> {
     const FORM: &str = "an (N, 2) float64 array of points";
     let src_pts_array = borrow::<f64>(src_pts, "src_pts", FORM)?;
-    let src = points(&contents(&src_pts_array), "src_pts")?;
+    let src = points(&contents(&src_pts_array)?, "src_pts")?;
     let dst_pts_array = borrow::<f64>(dst_pts, "dst_pts", FORM)?;
-    let dst = points(&contents(&dst_pts_array), "dst_pts")?;
+    let dst = points(&contents(&dst_pts_array)?, "dst_pts")?;
     let params = RansacParams {
         threshold: ransac_threshold,
         max_iters,
@@ -286,9 +325,9 @@ fn estimate_homography<'py>(
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, f64)> {
     const FORM: &str = "a uint8 height map of shape (X, Y)";
     let h0_array = borrow::<u8>(h0, "h0", FORM)?;
-    let a = contents(&h0_array);
+    let a = contents(&h0_array)?;
     let h1_array = borrow::<u8>(h1, "h1", FORM)?;
-    let b = contents(&h1_array);
+    let b = contents(&h1_array)?;
     if a.shape.len() != 2 {
         return Err(input_error(
             "h0",
@@ -325,7 +364,7 @@ fn forecast<'py>(
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     const FORM: &str = "a uint8 label array of shape (T, X, Y, Z) or (B, T, X, Y, Z)";
     let history_array = borrow::<u8>(history, "history", FORM)?;
-    let input = contents(&history_array);
+    let input = contents(&history_array)?;
     let ndim = input.shape.len();
     if ndim != 4 && ndim != 5 {
         return Err(input_error(
@@ -364,6 +403,7 @@ fn forecast<'py>(
     };
     let data = &input.data;
     check_forecast_input(data, batch, frames, grid, &params, ego.as_deref())?;
+    check_threads(threads)?;
     let threads = match threads {
         Some(1) => None,
         Some(n) if n > 1 && batch == 1 => None, // one sequence runs on the calling thread
@@ -405,7 +445,7 @@ fn ego_homographies<'py>(
 ) -> PyResult<Vec<Homography>> {
     const FORM: &str = "a float64 array of shape (steps, 3, 3) or (B, steps, 3, 3)";
     let array = borrow::<f64>(obj, "ego_motion", FORM)?;
-    let input = contents(&array);
+    let input = contents(&array)?;
     let s = &input.shape;
     let shared = s.len() == 3 && s[0] == steps && s[1..] == [3, 3];
     let per_sequence = s.len() == 4 && s[0] == batch && s[1] == steps && s[2..] == [3, 3];

@@ -118,7 +118,7 @@ pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
     frame_count("vol", vols, grid)?;
     crate::grid::check_labels("vol", vols)?;
     let inv = inverse_unscaled("H", h)?;
-    let mut out = vec![FREE; vols.len()];
+    let mut out = crate::error::filled_vec("vol", Some(vols.len()), FREE)?;
     out.par_chunks_mut(grid.voxels())
         .zip(vols.par_chunks(grid.voxels()))
         .for_each(|(dst, src)| warp_frame(src, grid, &inv, dst));
@@ -130,14 +130,14 @@ pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
 /// it: it is no motion of the plane (it would give NaN or a collapse everywhere).
 pub fn flow(h: &Homography, rows: usize, cols: usize) -> Result<Vec<f32>> {
     inverse_unscaled("H", h)?;
-    let mut out = Vec::with_capacity(rows * cols * 2);
-    for v in 0..rows {
-        for u in 0..cols {
-            let (du, dv) = apply(h, u as f64, v as f64)
-                .map_or((f64::NAN, f64::NAN), |(x, y)| (x - u as f64, y - v as f64));
-            out.push(du as f32);
-            out.push(dv as f32);
-        }
+    let len = rows.checked_mul(cols).and_then(|n| n.checked_mul(2));
+    let mut out = crate::error::filled_vec("shape", len, 0f32)?;
+    for (i, cell) in out.chunks_exact_mut(2).enumerate() {
+        let (v, u) = (i / cols, i % cols);
+        let (du, dv) = apply(h, u as f64, v as f64)
+            .map_or((f64::NAN, f64::NAN), |(x, y)| (x - u as f64, y - v as f64));
+        cell[0] = du as f32;
+        cell[1] = dv as f32;
     }
     Ok(out)
 }

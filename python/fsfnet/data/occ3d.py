@@ -12,10 +12,11 @@ The pickle holds ``data['infos'][scene]``: a time-ordered list of frame dicts wi
 
 from __future__ import annotations
 
+import itertools
 import pickle
 import warnings
 import zipfile
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,10 +83,30 @@ def read_scenes(info_file: Path, gts_dir: Path) -> list[Scene]:
     for name, frames in infos.items():
         if not isinstance(frames, list | tuple):
             raise DataError(f"{info_file}: infos[{name!r}] must be a list of frame dicts")
+        _check_frame_order(frames, info_file, str(name))
         scenes.append(
             Scene(str(name), tuple(_parse_frame(f, info_file, name, gts_dir) for f in frames))
         )
     return scenes
+
+
+def _check_frame_order(frames: list | tuple, info_file: Path, scene: str) -> None:
+    """A scene's frames must be in time order and each frame listed once: windows are cut
+    from the list as it is, so reversed or repeated frames would train and score nonsense."""
+    tokens = [f.get("token") for f in frames if isinstance(f, dict)]
+    repeated = sorted(str(t) for t, n in Counter(map(str, tokens)).items() if n > 1)
+    if repeated:
+        raise DataError(f"{info_file}: scene {scene!r} lists frame {repeated[0]!r} more than once")
+    stamps = [f.get("timestamp") for f in frames if isinstance(f, dict)]
+    if len(stamps) != len(frames) or any(not isinstance(t, int | float) for t in stamps):
+        return  # no timestamps (optional in the layout): the list order is the time order
+    for t, (before, after) in enumerate(itertools.pairwise(stamps)):
+        if not after > before:
+            raise DataError(
+                f"{info_file}: scene {scene!r} is not in time order: frame {t + 1} has "
+                f"timestamp {after}, not after frame {t}'s {before} (frames must be listed "
+                "oldest first, each once)"
+            )
 
 
 def _parse_frame(frame: Any, info_file: Path, scene: str, gts_dir: Path) -> Frame:
@@ -109,12 +130,18 @@ def load_labels(path: Path, grid: tuple[int, int, int], keys: tuple[str, ...] = 
     Raises :class:`DataError` naming the file when it is missing or unreadable, a key is
     absent, a shape differs from ``grid`` or a label exceeds 17.
     """
+    if path.is_dir():
+        raise DataError(f"labels file {path} is a folder, not a labels.npz")
     try:
-        with open(path, "rb") as handle, np.load(handle) as npz:
-            missing = [key for key in keys if key not in npz.files]
-            if missing:
-                raise DataError(f"{path}: missing key(s) {missing} (has {npz.files})")
-            arrays = {key: npz[key] for key in keys}
+        with open(path, "rb") as handle:
+            if handle.read(4) != b"PK\x03\x04":  # every .npz is a zip archive
+                raise DataError(f"{path} is not an .npz archive (no zip header)")
+            handle.seek(0)
+            with np.load(handle) as npz:
+                missing = [key for key in keys if key not in npz.files]
+                if missing:
+                    raise DataError(f"{path}: missing key(s) {missing} (has {npz.files})")
+                arrays = {key: npz[key] for key in keys}
     except FileNotFoundError as err:
         raise DataError(f"labels file {path} does not exist") from err
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:

@@ -79,6 +79,8 @@ def checkpoint_data_config(path: str) -> dict[str, Any]:
     """
     import torch
 
+    if Path(path).is_dir():
+        raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file")
     if not Path(path).is_file():
         raise CheckpointError(f"checkpoint file {path} does not exist")
     try:
@@ -137,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
     from fsfnet.evaluate.report import markdown, write_results
     from fsfnet.evaluate.runner import evaluate
 
+    if args.vis < 0:
+        raise InputError(f"--vis must be >= 0, got {args.vis}")
     if args.vis and not args.out:
         raise InputError("--vis needs --out DIR to write the pictures into")
     if args.out:

@@ -40,10 +40,17 @@ from fsfnet.models.fusion import QualityFusion
 from fsfnet.models.planning import PlanningHead
 from fsfnet.models.predictor import Predictor, VQMamba
 from fsfnet.models.tokenizer import Tokenizer
+from fsfnet.train.config import STAGES  # a stage's checkpoint holds it and those before trained
 
 CHECKPOINT_FORMAT = "fsfnet-checkpoint"
 CHECKPOINT_VERSION = 1
 VARIANTS: tuple[str, ...] = ("fsfnet", "vq-mamba", "bevflow", "no-fusion")
+# The last stage each variant needs trained.
+VARIANT_NEEDS: dict[str, str] = {
+    "fsfnet": "fusion",
+    "vq-mamba": "predictor",
+    "no-fusion": "predictor",
+}
 
 
 class FSFNet(nn.Module):
@@ -56,6 +63,9 @@ class FSFNet(nn.Module):
         self.vq = VQMamba(cfg.tokenizer, cfg.predictor)
         self.fusion = QualityFusion(cfg.fusion)
         self.planning = PlanningHead(cfg.planning)
+        # the stages whose weights were trained, when the model came from a stage checkpoint
+        # (None: unknown, e.g. a model built in code or saved without a stage)
+        self.trained_stages: tuple[str, ...] | None = None
 
     @property
     def tokenizer(self) -> Tokenizer:
@@ -159,6 +169,15 @@ class FSFNet(nn.Module):
         """
         if name not in VARIANTS:
             raise InputError(f"method must be one of {VARIANTS}, got {name!r}")
+        needs = VARIANT_NEEDS.get(name)
+        if needs is not None and self.trained_stages is not None:
+            if needs not in self.trained_stages:
+                have = ", ".join(self.trained_stages) or "none"
+                raise InputError(
+                    f"method {name!r} needs the {needs} stage trained, but this checkpoint "
+                    f"holds only the stage(s) {have} trained: give the checkpoint of the "
+                    f"{needs} stage (OUT/{needs}/best.pt), or train it first"
+                )
         return ModelMethod(name=name, model=self, ego_motion=ego_motion)
 
     @torch.no_grad()
@@ -208,6 +227,8 @@ class FSFNet(nn.Module):
             raise InputError(f"history must be (T, X, Y, Z) or (B, T, X, Y, Z), got {array.shape}")
         single = array.ndim == 4
         array = array[None] if single else array
+        if array.shape[0] == 0:
+            raise InputError(f"history: the batch is empty, got shape {array.shape}")
         expected = (self.cfg.data.history, *self.cfg.data.grid)
         if tuple(array.shape[1:]) != expected:
             raise InputError(
@@ -222,14 +243,20 @@ class FSFNet(nn.Module):
 
     def checkpoint(
         self,
-        stage: str = "",
+        stage: str | None = None,
         step: int = 0,
         epoch: int = 0,
         optimizer: dict[str, Any] | None = None,
         scheduler: dict[str, Any] | None = None,
         metrics: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """The checkpoint dict of docs/internals.md "Checkpoints" (weights on the CPU)."""
+        """The checkpoint dict of docs/internals.md "Checkpoints" (weights on the CPU).
+
+        ``stage`` is the last stage trained (default: the one the model was loaded with, or
+        "" when unknown); evaluation refuses a variant whose stage it does not hold.
+        """
+        if stage is None:
+            stage = self.trained_stages[-1] if self.trained_stages else ""
         return {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
@@ -268,12 +295,23 @@ class FSFNet(nn.Module):
             model.load_state_dict(checkpoint["model"], strict=True)
         except (KeyError, RuntimeError, TypeError, AttributeError) as err:
             raise CheckpointError(f"checkpoint weights do not match the model: {err}") from err
+        bad = nonfinite_tensors(checkpoint["model"])
+        if bad:
+            raise CheckpointError(
+                f"checkpoint holds NaN or inf weights ({', '.join(bad[:3])}"
+                f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
+            )
+        stage = checkpoint.get("stage")
+        if stage in STAGES:
+            model.trained_stages = STAGES[: STAGES.index(stage) + 1]
         return model.to(_default_device(device))
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None) -> FSFNet:
         """Load a model saved by :meth:`save` (or by the trainer) in one call."""
         path = Path(path)
+        if path.is_dir():
+            raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file")
         if not path.is_file():
             raise CheckpointError(f"checkpoint file {path} does not exist")
         try:
@@ -312,6 +350,17 @@ class ModelMethod:
             past = _as_numpy(batch["history_traj"], "history_traj").astype(np.float32)
         labels, traj = self.model._run(history, self.name, motion, past)
         return Prediction(labels=labels, traj=traj)
+
+
+def nonfinite_tensors(state: dict[str, Any]) -> list[str]:
+    """Names of the floating-point tensors of a state dict that hold NaN or inf."""
+    return [
+        name
+        for name, value in state.items()
+        if isinstance(value, Tensor)
+        and value.is_floating_point()
+        and not bool(torch.isfinite(value).all())
+    ]
 
 
 def estimate_history_traj(history: np.ndarray) -> np.ndarray:

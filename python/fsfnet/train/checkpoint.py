@@ -56,14 +56,52 @@ def save_checkpoint(
         "extra": dict(extra or {}),
     }
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())  # on disk before the rename makes it the checkpoint
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:  # torch reports a full disk as a RuntimeError
+        tmp.unlink(missing_ok=True)
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else err
+        raise CheckpointError(f"cannot write checkpoint {path}: {reason}") from err
     return path
+
+
+def check_writable(folder: Path) -> None:
+    """Fail at once, not after an epoch of work, when ``folder`` cannot take files."""
+    probe = folder / ".fsfnet-write-test"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"fsfnet")
+        probe.unlink()
+    except OSError as err:
+        raise CheckpointError(f"cannot write into {folder}: {err.strerror or err}") from err
+
+
+def newest_intact(folder: Path, stage: str) -> tuple[Path, dict[str, Any]] | None:
+    """The checkpoint of ``stage`` in ``folder`` that ``--resume`` continues from: the one at
+    the highest step among ``last.pt`` and ``epoch-NNN.pt`` that can be read (a file damaged
+    by a crash or a full disk is skipped), with its payload; None when there is none."""
+    found: tuple[Path, dict[str, Any]] | None = None
+    for path in [folder / "last.pt", *sorted(folder.glob("epoch-*.pt"))]:
+        if not path.is_file():
+            continue
+        try:
+            payload = load_checkpoint(path)
+        except CheckpointError:
+            continue
+        if payload["stage"] == stage and (found is None or payload["step"] > found[1]["step"]):
+            found = (path, payload)
+    return found
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` (on the CPU) and check its layout."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -83,7 +121,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def load_weights(model: torch.nn.Module, payload: dict[str, Any], path: str | Path) -> None:
-    """Load ``payload["model"]`` into ``model`` strictly; a mismatch names the checkpoint."""
+    """Load ``payload["model"]`` into ``model`` strictly; a mismatch or a NaN / inf weight
+    names the checkpoint."""
+    from fsfnet.models.fsfnet import nonfinite_tensors
+
+    bad = nonfinite_tensors(payload["model"])
+    if bad:
+        raise CheckpointError(
+            f"checkpoint {path} holds NaN or inf weights ({', '.join(bad[:3])}"
+            f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
+        )
     try:
         model.load_state_dict(payload["model"], strict=True)
     except RuntimeError as err:

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from fsfnet.errors import InputError
     from fsfnet.train.config import STAGES
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.stages import StageRun, check_stage_folders, run_stages
 
     if not args.data.is_dir():
         raise InputError(f"--data must be a dataset folder, {args.data} is not a folder")
@@ -83,19 +83,14 @@ def run(args: argparse.Namespace) -> int:
     keep_saved = args.resume and args.config is None and saved.is_file()
     cfg = load_config(args.preset, saved if keep_saved else args.config, args.overrides)
     stages = STAGES if args.stage == "all" else (args.stage,)
-    if not (args.resume or args.overwrite):
-        for stage in stages:
-            if (args.out / stage / "last.pt").exists():
-                raise InputError(
-                    f"{args.out / stage} holds an earlier run: --resume continues it, "
-                    "--overwrite trains it afresh over it (or pick another --out)"
-                )
+    run = StageRun(args.data, args.out, stages, resume=args.resume, overwrite=args.overwrite)
+    check_stage_folders(run)  # before the processes start
     ctx = init_distributed(args.device)
     if keep_saved and ctx.is_main:
         changes = f", changed by {len(args.overrides)} --set" if args.overrides else ""
         print(f"resuming with the run's config {saved}{changes}")
     try:
-        results = run_stages(cfg, StageRun(args.data, args.out, stages, args.resume), ctx)
+        results = run_stages(cfg, run, ctx)
     finally:
         ctx.close()
     if ctx.is_main:

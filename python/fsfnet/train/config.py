@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from fsfnet.errors import InputError
 
 STAGES = ("tokenizer", "predictor", "fusion")
+MAX_COUNT = 10**9  # epochs or steps beyond any run (larger ones overflow the schedule)
 SCHEDULES = ("cosine", "constant")
 
 
@@ -115,9 +116,15 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise InputError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.seed < 2**63:
+            raise InputError(f"train.seed must be in [0, 2**63), got {self.seed!r}")
         for stage in STAGES:
             if self.epochs(stage) < 0 or self.steps(stage) < 0:
                 raise InputError(f"train.{stage}_epochs and train.{stage}_steps must be >= 0")
+            if self.epochs(stage) > MAX_COUNT or self.steps(stage) > MAX_COUNT:
+                raise InputError(
+                    f"train.{stage}_epochs and train.{stage}_steps must be <= {MAX_COUNT}"
+                )
             if not self.lr(stage) > 0:
                 raise InputError(f"train.{stage}_lr must be > 0, got {self.lr(stage)!r}")
         if self.schedule not in SCHEDULES:

@@ -64,6 +64,31 @@ class MetricsLog:
         with self.path.open("a") as f:
             f.write(json.dumps({"time": round(time.time(), 3), **record}) + "\n")
 
+    def drop(self, stage: str, after_step: int = -1) -> int:
+        """Delete the lines of ``stage`` past ``after_step`` (all of them by default): a stage
+        resumed from step s repeats the steps after s, a stage trained afresh all of its own.
+        Returns how many lines went."""
+        if self.path is None or not self.path.is_file():
+            return 0
+        kept, dropped = [], 0
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:  # a line cut short by a crash
+                dropped += 1
+                continue
+            past = int(record.get("step", 0)) > after_step
+            stale = "event" not in record or after_step < 0  # events of a replaced run go
+            if record.get("stage") == stage and past and stale:
+                dropped += 1
+            else:
+                kept.append(line)
+        if dropped:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            tmp.replace(self.path)
+        return dropped
+
 
 @dataclass
 class _Plan:

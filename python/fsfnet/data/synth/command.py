@@ -38,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="the last K scenes form a test split, apart from val (default: none)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier synthetic dataset in --out whole (default: refuse)",
+    )
     knobs = parser.add_argument_group(
         "imperfections and traffic (defaults: the realistic, hard setting)"
     )
@@ -120,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         grid=tuple(args.grid),
         split_val=args.split_val,
         split_test=args.split_test,
+        overwrite=args.overwrite,
         **knobs_from(args),
     )
     print(f"wrote {args.scenes} scenes x {args.frames} frames to {out}")

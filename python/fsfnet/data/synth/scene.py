@@ -39,11 +39,21 @@ class SynthConfig:
     def validate(self) -> None:
         if len(self.grid) != 3 or min(self.grid) < 1 or self.grid[2] < 4:
             raise InputError(f"grid must be (X, Y, Z) with Z >= 4, got {self.grid}")
+        if max(self.grid[:2]) > MAX_SIDE or self.grid[2] > MAX_HEIGHT:
+            raise InputError(
+                f"grid must be at most {MAX_SIDE} x {MAX_SIDE} x {MAX_HEIGHT} voxels "
+                f"({MAX_SIDE * 0.4:.0f} m square, {MAX_HEIGHT * 0.4:.1f} m tall: above that the "
+                f"synthetic world is empty), got {self.grid}"
+            )
         for name in ("border_noise", "flicker", "holes", "roughness"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InputError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.density < 0 or self.hills < 0 or self.pose_jitter_deg < 0:
             raise InputError("density, hills and pose_jitter_deg must be >= 0")
+
+
+MAX_SIDE = 1024  # voxels along X and Y (Occ3D: 200)
+MAX_HEIGHT = 64  # voxels along Z (Occ3D: 16)
 
 
 @dataclass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import shutil
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -102,6 +103,7 @@ def generate(
     split_val: int | None = None,
     split_test: int = 0,
     progress: bool = True,
+    overwrite: bool = False,
     **knobs: Any,
 ) -> Path:
     """Write ``scenes`` synthetic scenes of ``frames`` frames into ``out`` (Occ3D layout).
@@ -112,6 +114,10 @@ def generate(
     ``val`` split, the rest ``train``. ``knobs`` are :class:`SynthConfig` fields
     (``border_noise``, ``flicker``, ``occlusion``, ``holes``, ``density``, ``hills``, ``roughness``,
     ``pose_jitter_deg``). Scene ``i`` depends only on ``(seed, i)``. Returns ``out``.
+
+    A folder that already holds a dataset is refused, so two datasets never mix; with
+    ``overwrite`` an earlier synthetic one is deleted whole first (a dataset fsfnet synth did
+    not write is never touched).
     """
     if scenes < 1 or frames < 1:
         raise InputError(f"scenes and frames must be >= 1, got {scenes}, {frames}")
@@ -125,6 +131,7 @@ def generate(
     out = Path(out)
     _refuse_foreign_pickles(out)
     gts = out / "gts"
+    _clear_earlier_dataset(out, overwrite)
     gts.mkdir(parents=True, exist_ok=True)
     splits: dict[str, dict[str, list]] = {"train": {}, "val": {}}
     if split_test:
@@ -150,6 +157,30 @@ def generate(
         # an earlier run's split: its scenes may now belong to another split
         (out / info_file_name(split)).unlink(missing_ok=True)
     return out
+
+
+def _clear_earlier_dataset(out: Path, overwrite: bool) -> None:
+    """Refuse a folder holding a dataset, or (``overwrite``) delete the synthetic one in it."""
+    pickles = [out / info_file_name(s) for s in ("train", "val", "test")]
+    pickles = [p for p in pickles if p.is_file()]
+    gts = out / "gts"
+    labels = gts.is_dir() and any(gts.iterdir())
+    if not (pickles or labels):
+        return
+    if not overwrite:
+        raise InputError(
+            f"{out} already holds a dataset: overwrite replaces it whole "
+            "(fsfnet synth --overwrite), or write the new one elsewhere"
+        )
+    if labels and not pickles:
+        raise InputError(
+            f"{gts} holds labels without fsfnet synth's info pickles: not replacing them, "
+            "write the synthetic dataset elsewhere"
+        )
+    for path in pickles:
+        path.unlink()
+    if gts.is_dir():
+        shutil.rmtree(gts)
 
 
 def _refuse_foreign_pickles(out: Path) -> None:
