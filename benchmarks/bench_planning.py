@@ -22,7 +22,9 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, help="a trained FSF-Net checkpoint")
     parser.add_argument("--data", type=Path, help="dataset of the checkpoint (default: demo's)")
     parser.add_argument("--split", help="split to score (default: test if written, else val)")
-    parser.add_argument("--axis-aligned-box", action="store_true", help="the references' box")
+    parser.add_argument(
+        "--ego-box", choices=("rotated", "axis-aligned", "reference"), default="rotated"
+    )
     args = parser.parse_args()
 
     from fsfnet.cli import main as cli
@@ -45,7 +47,7 @@ def main() -> None:
     results = evaluate(
         windows,
         [build_method("fsfnet", str(checkpoint), "cpu")],
-        rotate_ego_box=not args.axis_aligned_box,
+        ego_box=args.ego_box,
         batch_size=2,
     )
     print(

@@ -73,6 +73,20 @@ def test_hand_computed_tp_fp_fn() -> None:
     assert result.iou == pytest.approx(50.0)
 
 
+def test_an_empty_truth_scores_occupancy_as_occworld_does() -> None:
+    gt = _free((1, 1, 4, 1, 1))  # nothing occupied in the whole split
+    pred = _free((1, 1, 4, 1, 1))
+    pred[0, 0, 1, 0, 0] = 4  # one false positive
+    scores = {}
+    for protocol in ("occworld", "occ3d"):
+        metrics = OccupancyMetrics(horizons=1, protocol=protocol)
+        metrics.update(pred, gt, np.ones(gt.shape, bool))
+        scores[protocol] = metrics.compute().horizons[0].iou
+    # OccWorld's occupancy IoU is a class like the others: absent from the truth -> 100;
+    # Occ3D's is TP / union = 0 / 1
+    assert scores == {"occworld": pytest.approx(100.0), "occ3d": pytest.approx(0.0)}
+
+
 def test_counts_are_summed_over_the_split_not_averaged_per_batch() -> None:
     metrics = OccupancyMetrics(horizons=1)
     gt = _free((1, 1, 2, 1, 1))

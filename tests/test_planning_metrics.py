@@ -86,6 +86,27 @@ def test_box_on_the_path_collides_box_beside_does_not() -> None:
     assert report.collision["2s"] == pytest.approx(25.0)  # one of four steps
 
 
+def test_reference_box_is_shifted_in_whole_cells_and_clipped_as_uniad_does() -> None:
+    # an 8 x 8 map at 0.5 m: the box at the origin covers cells x 1..7, y 2..5 (centres
+    # -1.25..1.75 along, -0.75..0.75 across: 4.084 x 1.85 m, centre 0.5 m ahead)
+    def hit(traj_xy: tuple[float, float], cell: tuple[int, int], box: str) -> bool:
+        obstacles = np.zeros((1, 1, 8, 8), bool)
+        obstacles[(0, 0, *cell)] = True
+        traj = np.array([[traj_xy]], dtype=np.float64)
+        return bool(ego_collisions(traj, obstacles, voxel_size=0.5, box=box)[0, 0])
+
+    # 0.3 m aside is 0.6 cell: truncated, the reference box stays on cells y 2..5, while the
+    # box at the exact point covers the centres within -0.625..1.225 m, cells y 3..5
+    assert hit((0.0, 0.3), (4, 2), "reference") and not hit((0.0, 0.3), (4, 2), "axis-aligned")
+    # 5 m ahead the box has left the map: the reference clips it onto the last row
+    assert hit((5.0, 0.0), (7, 3), "reference") and not hit((5.0, 0.0), (7, 3), "axis-aligned")
+    # on the grid the two agree: one cell (0.5 m) ahead moves the box to cells x 2..8
+    for cell in [(1, 3), (2, 3), (7, 5), (7, 6)]:
+        assert hit((0.5, 0.0), cell, "reference") == hit((0.5, 0.0), cell, "axis-aligned")
+    with pytest.raises(InputError, match="box must be one of"):
+        ego_collisions(np.zeros((1, 1, 2)), np.zeros((1, 1, 8, 8), bool), box="square")
+
+
 def test_rotated_ego_follows_the_heading() -> None:
     # driving along +y (a left turn completed): heading pi/2
     pred = np.array([[[0.0, 2.0], [0.0, 4.0], [0.0, 6.0], [0.0, 8.0]]])
@@ -94,8 +115,8 @@ def test_rotated_ego_follows_the_heading() -> None:
     aside = _obstacles(4, (1, 1.8, 4.0))  # 1.8 m to the side along x: inside only unrotated
     assert ego_collisions(pred, ahead)[0, 1]
     assert not ego_collisions(pred, aside)[0, 1]
-    assert not ego_collisions(pred, ahead, rotate=False)[0, 1]
-    assert ego_collisions(pred, aside, rotate=False)[0, 1]
+    assert not ego_collisions(pred, ahead, box="axis-aligned")[0, 1]
+    assert ego_collisions(pred, aside, box="axis-aligned")[0, 1]
 
 
 def test_heading_kept_when_standing_still() -> None:
@@ -151,7 +172,7 @@ def test_future_obstacles_are_seen_from_the_trajectory_frame() -> None:
         assert np.argwhere(seen[0, t]).tolist() == [list(_cell(4.0, -3.0))]
     # a plan that steps onto the pole at step 2 collides there, and only there
     plan = np.array([[[2.0, 0.0], [4.0, -3.0], [6.0, 0.0], [8.0, 0.0]]])
-    assert ego_collisions(plan, seen, rotate=False).tolist() == [[False, True, False, False]]
+    assert ego_collisions(plan, seen, box="axis-aligned").tolist() == [[False, True, False, False]]
     with pytest.raises(InputError, match="poses"):
         obstacles_in_reference_frame(frames, poses[:, :4])
 

@@ -11,23 +11,37 @@ from fsfnet.models import scan
 from fsfnet.models.scan import linear_scan, resolve_method, selective_scan
 
 
-def _numpy_selective_scan(u, delta, A, B, C, D, z, delta_bias):
+def _per_channel(BC: np.ndarray, batch: int, dim: int, length: int) -> np.ndarray:
+    """B or C of any of mamba_ssm's forms as (batch, dim, N, L), one entry per channel."""
+    if BC.ndim == 2:  # (dim, N), fixed
+        return np.broadcast_to(BC[None, :, :, None], (batch, dim, BC.shape[1], length))
+    if BC.ndim == 3:  # (batch, N, L)
+        return np.broadcast_to(BC[:, None], (batch, dim, *BC.shape[1:]))
+    group_of = [d * BC.shape[1] // dim for d in range(dim)]  # (batch, G, N, L)
+    return BC[:, group_of]
+
+
+def _numpy_selective_scan(u, delta, A, B, C, D, z, delta_bias, last_state=False):
     """x_t = exp(delta_t A) x_{t-1} + delta_t B_t u_t; y_t = C_t x_t + D u_t; y *= silu(z)."""
     u, delta, A, B, C, D, z, bias = (
         t.detach().double().numpy() for t in (u, delta, A, B, C, D, z, delta_bias)
     )
     delta = np.log1p(np.exp(delta + bias[:, None]))  # softplus
     batch, dim, length = u.shape
+    B, C = (_per_channel(t, batch, dim, length) for t in (B, C))
     y = np.zeros((batch, dim, length))
+    states = np.zeros((batch, dim, A.shape[1]))
     for b in range(batch):
         x = np.zeros((dim, A.shape[1]))
         for t in range(length):
             x = (
                 np.exp(delta[b, :, t, None] * A) * x
-                + delta[b, :, t, None] * B[b, None, :, t] * u[b, :, t, None]
+                + delta[b, :, t, None] * B[b, :, :, t] * u[b, :, t, None]
             )
-            y[b, :, t] = x @ C[b, :, t] + D * u[b, :, t]
-    return y * z / (1 + np.exp(-z))
+            y[b, :, t] = (x * C[b, :, :, t]).sum(-1) + D * u[b, :, t]
+        states[b] = x
+    y = y * z / (1 + np.exp(-z))
+    return (y, states) if last_state else y
 
 
 def _inputs(batch=2, dim=3, state=4, length=150, seed=0):
@@ -50,6 +64,41 @@ def test_values_equal_numpy_recurrence(method: str) -> None:
     expected = _numpy_selective_scan(u, delta, A, B, C, D, z, bias)
     assert y.shape == u.shape and y.dtype == torch.float32
     np.testing.assert_allclose(y.numpy(), expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("form", ["fixed", "grouped"])
+@pytest.mark.parametrize("method", ["reference", "loop", "chunked"])
+def test_mamba_ssm_forms_of_B_and_C_and_the_last_state(method: str, form: str) -> None:
+    u, delta, A, _, _, D, z, bias = _inputs(batch=2, dim=6, length=70)
+    gen = torch.Generator().manual_seed(5)
+    shape = (6, 4) if form == "fixed" else (2, 3, 4, 70)  # (dim, N) or (batch, G, N, L)
+    B, C = torch.randn(shape, generator=gen), torch.randn(shape, generator=gen)
+    y, state = selective_scan(
+        u, delta, A, B, C, D, z, bias, delta_softplus=True, return_last_state=True, method=method
+    )
+    expected, expected_state = _numpy_selective_scan(u, delta, A, B, C, D, z, bias, True)
+    np.testing.assert_allclose(y.numpy(), expected, rtol=1e-4, atol=1e-4)
+    assert state.shape == (2, 6, 4) and state.dtype == torch.float32
+    np.testing.assert_allclose(state.numpy(), expected_state, rtol=1e-4, atol=1e-4)
+
+
+def test_stepping_from_the_last_state_continues_the_scan() -> None:
+    u, delta, A, B, C, D, z, bias = _inputs(length=9)
+    whole = selective_scan(u, delta, A, B, C, D, z, bias, delta_softplus=True)
+    _, state = selective_scan(
+        *(t[..., :8] for t in (u, delta)),
+        A,
+        *(t[..., :8] for t in (B, C)),
+        D,
+        z[..., :8],
+        bias,
+        delta_softplus=True,
+        return_last_state=True,
+    )
+    step = scan.selective_state_update(
+        state, u[..., 8], delta[..., 8], A, B[..., 8], C[..., 8], D, z[..., 8], bias, True
+    )
+    torch.testing.assert_close(step, whole[..., 8], rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("method", ["loop", "chunked"])
@@ -88,7 +137,9 @@ def test_auto_dispatch_and_errors() -> None:
         with pytest.raises(InputError, match="mamba_ssm"):
             resolve_method("mamba_ssm", torch.device("cpu"))
     u, delta, A, B, C, *_ = _inputs(length=5)
-    with pytest.raises(InputError, match="B must have shape"):
+    with pytest.raises(InputError, match=r"B must be \(dim, N\)"):
         selective_scan(u, delta, A, B[:, :2], C)
+    with pytest.raises(InputError, match="G = 2 must divide dim = 3"):
+        selective_scan(u, delta, A, B[:, None].expand(-1, 2, -1, -1), C)
     with pytest.raises(InputError, match="A must be"):
         selective_scan(u, delta, A[:2], B, C)

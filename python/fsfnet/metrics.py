@@ -9,7 +9,9 @@ Two protocols:
 
 - ``"occworld"`` (default; OccWorld's ``utils/metric_util.py``): every voxel counts; mIoU
   is the mean over the 17 semantic classes 0..16 (``others`` included, OccWorld's
-  ``unique_label``), a class absent from the ground truth of the split counting as IoU 100.
+  ``unique_label``), a class absent from the ground truth of the split counting as IoU 100;
+  the occupancy IoU follows the same rule (no occupied voxel in the ground truth: 100, even
+  where something is predicted).
 - ``"occ3d"`` (the Occ3D-nuScenes benchmark): only voxels inside ``mask_camera`` count; a
   class with an empty union (neither in the ground truth nor predicted) is skipped, so mIoU
   is the mean over the remaining classes (``nanmean``).
@@ -126,10 +128,12 @@ def iou_from_confusion(
     occ_gt = confusion[:FREE, :].sum()
     occ_pred = confusion[:, :FREE].sum()
     occ_union = occ_gt + occ_pred - occ_tp
-    if occ_union > 0:
+    if protocol == "occworld" and occ_gt == 0:
+        iou = 1.0  # OccWorld scores occupancy as one more class: absent from the truth is 100
+    elif occ_union > 0:
         iou = float(occ_tp / occ_union)
     else:
-        iou = 1.0 if protocol == "occworld" else float("nan")
+        iou = float("nan")
     return 100.0 * iou, 100.0 * miou, 100.0 * per_class
 
 

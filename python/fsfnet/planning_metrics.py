@@ -17,8 +17,17 @@ The semantics follow the ST-P3 / UniAD / OccWorld planning metric
 - "L2 at 1 s" and "collision at 1 s" average the per-step values over the steps up to 1 s
   (the reference's ``[:cur_time]``); the ``*_at`` variants use that step alone.
 
-One deliberate difference: the references slide an axis-aligned box; here the box turns
-with the heading (from the direction of motion). ``rotate=False`` gives the reference.
+The ego box has three forms (``box=``):
+
+- ``"rotated"`` (default): the cells whose centre lies inside the box placed at the exact
+  trajectory point and turned to the heading (from the direction of motion); cells off the
+  map are not tested.
+- ``"axis-aligned"``: the same box, never turned, as the references keep it.
+- ``"reference"``: UniAD's rasterisation as well: the cells of the axis-aligned box at the
+  origin, each shifted by the trajectory point in cells, the shifted index truncated to a
+  whole cell and clipped at the map border (so a box partly off the map tests the border
+  cells). It equals ``"axis-aligned"`` where the points lie on the 0.5 m grid and differs by
+  up to a cell elsewhere; use it for tables compared with the references' numbers.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ EGO_WIDTH_M = 1.85
 EGO_LENGTH_M = 4.084
 EGO_CENTER_OFFSET_M = 0.5  # box centre ahead of the trajectory point (ST-P3 / UniAD)
 MIN_MOTION_M = 0.05  # below this step length the heading is kept from the step before
+BOXES = ("rotated", "axis-aligned", "reference")
 
 
 def to_numpy(value: Any) -> Any:
@@ -175,19 +185,39 @@ def ego_collisions(
     traj: np.ndarray,
     obstacles: np.ndarray,
     voxel_size: float = VOXEL_SIZE,
-    rotate: bool = True,
+    box: str = "rotated",
 ) -> np.ndarray:
-    """Whether the ego box on ``traj (B, F, 2)`` hits ``obstacles (B, F, X, Y)``: ``(B, F)``."""
+    """Whether the ego box on ``traj (B, F, 2)`` hits ``obstacles (B, F, X, Y)``: ``(B, F)``.
+
+    ``box`` is one of :data:`BOXES` (see the module doc)."""
+    _check_box(box)
     traj = _check_traj(traj, "traj")
     obstacles = np.asarray(to_numpy(obstacles), dtype=bool)
     if obstacles.ndim != 4 or obstacles.shape[:2] != traj.shape[:2]:
         raise InputError(
             f"obstacles must be (B, F, X, Y) matching traj {traj.shape[:2]}, got {obstacles.shape}"
         )
+    if box == "reference":
+        return _reference_collisions(traj, obstacles, voxel_size)
     centers = cell_centers(obstacles.shape[2:], voxel_size)
-    heading = headings(traj) if rotate else np.zeros(traj.shape[:2])
+    heading = headings(traj) if box == "rotated" else np.zeros(traj.shape[:2])
     inside = box_mask(centers, traj, heading, forward_offset=EGO_CENTER_OFFSET_M)
     return (inside & obstacles).any(axis=(-2, -1))
+
+
+def _reference_collisions(traj: np.ndarray, obstacles: np.ndarray, voxel_size: float) -> np.ndarray:
+    """UniAD's test: the box cells at the origin shifted by ``traj / voxel_size`` cells,
+    truncated and clipped to the map. ``(B, F)``."""
+    grid = obstacles.shape[2:]
+    centers = cell_centers(grid, voxel_size)
+    at_origin = box_mask(centers, np.zeros(2), np.zeros(()), forward_offset=EGO_CENTER_OFFSET_M)
+    cells = np.argwhere(at_origin).astype(np.float64)  # (K, 2) cell indices
+    shifted = cells[None, None] + traj[:, :, None, :] / voxel_size  # (B, F, K, 2)
+    index = np.floor(shifted).astype(np.int64)  # indices are >= 0 on the map: trunc = floor
+    ix = np.clip(index[..., 0], 0, grid[0] - 1)
+    iy = np.clip(index[..., 1], 0, grid[1] - 1)
+    b, f = np.meshgrid(np.arange(traj.shape[0]), np.arange(traj.shape[1]), indexing="ij")
+    return obstacles[b[..., None], f[..., None], ix, iy].any(axis=-1)
 
 
 def constant_velocity(history_traj: np.ndarray, steps: int) -> np.ndarray:
@@ -253,14 +283,15 @@ class PlanningMetrics:
         steps: int,
         frame_interval_s: float = FRAME_INTERVAL_S,
         voxel_size: float = VOXEL_SIZE,
-        rotate: bool = True,
+        box: str = "rotated",
     ) -> None:
         if not isinstance(steps, int) or steps < 1:
             raise InputError(f"steps must be a positive int, got {steps!r}")
+        _check_box(box)
         self.steps = steps
         self.frame_interval_s = frame_interval_s
         self.voxel_size = voxel_size
-        self.rotate = rotate
+        self.box = box
         self.l2_sum = np.zeros(steps)
         self.collision_sum = np.zeros(steps)
         self.excluded = np.zeros(steps, dtype=np.int64)
@@ -278,8 +309,8 @@ class PlanningMetrics:
             raise InputError(f"expected {self.steps} trajectory steps, got {distances.shape[1]}")
         self.l2_sum += distances.sum(axis=0)
         if obstacles is not None:
-            gt_hits = ego_collisions(gt, obstacles, self.voxel_size, self.rotate)
-            hits = ego_collisions(pred, obstacles, self.voxel_size, self.rotate)
+            gt_hits = ego_collisions(gt, obstacles, self.voxel_size, self.box)
+            hits = ego_collisions(pred, obstacles, self.voxel_size, self.box)
             self.collision_sum += (hits & ~gt_hits).sum(axis=0)
             self.excluded += gt_hits.sum(axis=0)
             self.collision_samples += distances.shape[0]
@@ -307,6 +338,11 @@ class PlanningMetrics:
         whole = [out[k] for k in ("1s", "2s", "3s") if k in out]
         out["avg"] = float(np.mean(whole)) if whole else float(np.mean(values))
         return out
+
+
+def _check_box(box: str) -> None:
+    if box not in BOXES:
+        raise InputError(f"box must be one of {BOXES}, got {box!r}")
 
 
 def _check_traj(value: Any, name: str) -> np.ndarray:

@@ -65,9 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="metric protocol: occworld (all voxels; default) or occ3d (mask_camera)",
     )
     parser.add_argument(
-        "--axis-aligned-box",
-        action="store_true",
-        help="collision test with the references' axis-aligned ego box (default: rotated)",
+        "--ego-box",
+        choices=("rotated", "axis-aligned", "reference"),
+        default="rotated",
+        help="ego box of the collision test: turned to the heading (default), axis-aligned "
+        "as in the references, or reference (axis-aligned, shifted in whole cells and clipped "
+        "at the border, as UniAD's code rasterises it: for tables compared with theirs)",
     )
     parser.add_argument("--vis", type=int, default=0, metavar="N", help="draw N samples")
 
@@ -153,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         limit=args.limit,
         keep_examples=args.vis if args.out else 0,
-        rotate_ego_box=not args.axis_aligned_box,
+        ego_box=args.ego_box,
     )
     sys.stdout.write(markdown(results))
     if args.out:

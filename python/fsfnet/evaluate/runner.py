@@ -81,7 +81,7 @@ def evaluate(
     batch_size: int = 1,
     limit: int | None = None,
     keep_examples: int = 0,
-    rotate_ego_box: bool = True,
+    ego_box: str = "rotated",
     progress: bool = True,
 ) -> Results:
     """Score ``methods`` on ``data``.
@@ -132,7 +132,7 @@ def evaluate(
         if gt_traj is not None:
             for name, traj in planned.items():
                 if name not in planning:
-                    planning[name] = PlanningMetrics(future, rotate=rotate_ego_box)
+                    planning[name] = PlanningMetrics(future, box=ego_box)
                 planning[name].update(traj, gt_traj, obstacles)
         n = batch["history"].shape[0]
         for i in range(min(n, keep_examples - len(examples))):
@@ -158,7 +158,7 @@ def evaluate(
         samples=samples,
         methods={n: occupancy[n].compute() for n in names},
         planning={n: p.compute() for n, p in ordered.items()},
-        planning_box="rotated" if rotate_ego_box else "axis-aligned",
+        planning_box=ego_box,
         examples=examples,
     )
 

@@ -52,27 +52,35 @@ def selective_scan(
     z: Tensor | None = None,
     delta_bias: Tensor | None = None,
     delta_softplus: bool = False,
+    return_last_state: bool = False,
     method: str = "auto",
-) -> Tensor:
-    """Selective scan with the shapes of ``mamba_ssm.selective_scan_fn``.
+) -> Tensor | tuple[Tensor, Tensor]:
+    """Selective scan with the interface of ``mamba_ssm.selective_scan_fn``.
 
     Args:
         u, delta, z: ``(batch, dim, L)``.
         A: ``(dim, N)``, real (negative for a stable recurrence).
-        B, C: ``(batch, N, L)``, input-dependent.
+        B, C: each either ``(dim, N)`` (fixed, shared by the batch and every step),
+            ``(batch, N, L)`` (input-dependent, shared by the channels) or
+            ``(batch, G, N, L)`` (input-dependent per group: channel ``d`` reads group
+            ``d // (dim / G)``, ``G`` dividing ``dim``).
         D, delta_bias: ``(dim,)``.
         delta_softplus: apply softplus to ``delta + delta_bias``.
+        return_last_state: also return the state after the last step, float32
+            ``(batch, dim, N)``, from which :func:`selective_state_update` continues.
         method: one of :data:`METHODS`; ``"auto"`` dispatches by device.
 
     Returns:
-        ``y`` of shape ``(batch, dim, L)`` in the dtype of ``u``.
+        ``y`` of shape ``(batch, dim, L)`` in the dtype of ``u``, or ``(y, last_state)``.
     """
     _check_shapes(u, delta, A, B, C, D, z, delta_bias)
     method = resolve_method(method, u.device)
     if method == "mamba_ssm":
-        return _mamba_ssm_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        return _mamba_ssm_scan(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+        )
     dtype = u.dtype
-    u, delta, B, C = u.float(), delta.float(), B.float(), C.float()
+    u, delta = u.float(), delta.float()
     if delta_bias is not None:
         delta = delta + delta_bias.float()[:, None]
     if delta_softplus:
@@ -80,14 +88,76 @@ def selective_scan(
     # Time-major layout so that every step touches one contiguous (b * d * n) slice.
     delta_t = delta.permute(2, 0, 1).unsqueeze(-1)  # (l, b, d, 1)
     decay = torch.exp(delta_t * A.float())  # (l, b, d, n)
-    drive = (delta * u).permute(2, 0, 1).unsqueeze(-1) * B.permute(2, 0, 1).unsqueeze(2)
+    drive = (delta * u).permute(2, 0, 1).unsqueeze(-1) * _time_major(B, u.shape[1])
     states = linear_scan(decay, drive, method)  # (l, b, d, n)
-    y = torch.einsum("lbdn,bnl->bdl", states, C)
+    y = _read_out(states, C)  # (b, d, l)
     if D is not None:
         y = y + u * D.float()[:, None]
     if z is not None:
         y = y * F.silu(z.float())
+    if return_last_state:
+        return y.to(dtype), states[-1]
     return y.to(dtype)
+
+
+def selective_state_update(
+    state: Tensor,
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = None,
+    z: Tensor | None = None,
+    dt_bias: Tensor | None = None,
+    dt_softplus: bool = False,
+) -> Tensor:
+    """One step of the scan from a cached state, as ``mamba_ssm``'s
+    ``selective_state_update``: ``state`` float32 ``(batch, dim, N)`` is updated in place.
+
+    ``x``, ``dt``, ``z``: ``(batch, dim)``; ``A``: ``(dim, N)``; ``B``, ``C``: ``(batch, N)``
+    or ``(batch, G, N)``; ``D``, ``dt_bias``: ``(dim,)``. Returns ``y`` ``(batch, dim)``.
+    """
+    if state.ndim != 3 or tuple(state.shape[1:]) != tuple(A.shape):
+        raise InputError(
+            f"state must be (batch, dim, N) = (batch, {tuple(A.shape)}), got {tuple(state.shape)}"
+        )
+    delta = dt.float() + (dt_bias.float() if dt_bias is not None else 0.0)
+    if dt_softplus:
+        delta = F.softplus(delta)
+    dim = x.shape[1]
+    b_step = _time_major(B[..., None], dim)[0]  # (batch, dim or 1, N)
+    c_step = _time_major(C[..., None], dim)[0]
+    state.mul_(torch.exp(delta[..., None] * A.float()))
+    state.add_(delta[..., None] * x.float()[..., None] * b_step)
+    y = (state * c_step).sum(-1)
+    if D is not None:
+        y = y + x.float() * D.float()
+    if z is not None:
+        y = y * F.silu(z.float())
+    return y.to(x.dtype)
+
+
+def _read_out(states: Tensor, C: Tensor) -> Tensor:
+    """``y[b, d, l] = sum_n states[l, b, d, n] * C`` for the three forms of ``C``."""
+    C = C.float()
+    if C.ndim == 2:
+        return torch.einsum("lbdn,dn->bdl", states, C)
+    if C.ndim == 3:
+        return torch.einsum("lbdn,bnl->bdl", states, C)
+    per_channel = C.repeat_interleave(states.shape[2] // C.shape[1], dim=1)  # (b, d, n, l)
+    return torch.einsum("lbdn,bdnl->bdl", states, per_channel)
+
+
+def _time_major(BC: Tensor, dim: int) -> Tensor:
+    """B or C as a float32 factor broadcasting against ``(l, b, d, n)`` states."""
+    BC = BC.float()
+    if BC.ndim == 2:  # (d, n): fixed
+        return BC[None, None]
+    if BC.ndim == 3:  # (b, n, l): shared by the channels
+        return BC.permute(2, 0, 1).unsqueeze(2)  # (l, b, 1, n)
+    per_channel = BC.repeat_interleave(dim // BC.shape[1], dim=1)  # (b, G, n, l) -> (b, d, n, l)
+    return per_channel.permute(3, 0, 1, 2)  # (l, b, d, n)
 
 
 def selective_scan_ref(
@@ -102,7 +172,9 @@ def selective_scan_ref(
     delta_softplus: bool = False,
 ) -> Tensor:
     """The sequential recurrence written out step by step (the reference of the tests)."""
-    return selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, "reference")
+    y = selective_scan(u, delta, A, B, C, D, z, delta_bias, delta_softplus, method="reference")
+    assert isinstance(y, Tensor)
+    return y
 
 
 def resolve_method(method: str, device: torch.device) -> str:
@@ -247,10 +319,20 @@ def _check_shapes(
     if A.ndim != 2 or A.shape[0] != dim:
         raise InputError(f"A must be (dim={dim}, N), got shape {tuple(A.shape)}")
     state = A.shape[1]
+    for name, BC in (("B", B), ("C", C)):
+        forms = {2: (dim, state), 3: (batch, state, length)}
+        if BC.ndim == 4:
+            groups = BC.shape[1]
+            if groups < 1 or dim % groups:
+                raise InputError(f"{name}: the groups G = {groups} must divide dim = {dim}")
+            forms[4] = (batch, groups, state, length)
+        if tuple(BC.shape) != forms.get(BC.ndim):
+            raise InputError(
+                f"{name} must be (dim, N) = {(dim, state)}, (batch, N, L) = "
+                f"{(batch, state, length)} or (batch, G, N, L), got {tuple(BC.shape)}"
+            )
     expected = {
         "delta": (delta, (batch, dim, length)),
-        "B": (B, (batch, state, length)),
-        "C": (C, (batch, state, length)),
         "D": (D, (dim,)),
         "z": (z, (batch, dim, length)),
         "delta_bias": (delta_bias, (dim,)),
