@@ -239,3 +239,26 @@ def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
     fusion.cfg = FusionConfig.tiny()  # with VQ-Mamba's input, the same weights differ
     with torch.no_grad():
         assert not torch.allclose(fusion(bev, probs)[0].logits, fusion(bev, other)[0].logits)
+
+
+def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
+    cfg = dataclasses.replace(FusionConfig.tiny(), quality_inputs=True)
+    fusion = QualityFusion(cfg)
+    bev, probs, _ = _inputs(b=1, f=2, seed=4)
+    low, high = torch.zeros(1, 2, 2, 12, 10), torch.ones(1, 2, 2, 12, 10)
+    # untrained: the gate weights of the maps are zero and the U-Net's head is zero
+    start = fusion(bev, probs, quality=low)[0].logits
+    torch.testing.assert_close(start, fusion(bev, probs, quality=high)[0].logits)
+    # BEV says 4, VQ says 11 everywhere; trust map 0 weighs the VQ label of class 11 by +20
+    bev_one = torch.full((1, 2, 12, 10, 16), 4)
+    probs_one = F.one_hot(torch.full((1, 2, 12, 10, 16), 11), C).permute(0, 1, 5, 2, 3, 4)
+    with torch.no_grad():
+        fusion.gate_quality[1, 11, 0] = 20.0
+    band = low.clone()
+    band[:, :, 0, :, :5] = 1.0  # trusted where map 0 is 1: the first 5 columns of y
+    labels = fusion(bev_one, probs_one.float(), quality=band)[0].logits.argmax(dim=2)
+    assert bool((labels[..., :5, :] == 11).all()) and bool((labels[..., 5:, :] == 4).all())
+    with pytest.raises(InputError, match="needs quality maps"):
+        fusion(bev, probs)
+    with pytest.raises(InputError, match="quality_inputs is off"):
+        QualityFusion(FusionConfig.tiny())(bev, probs, quality=low)

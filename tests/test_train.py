@@ -345,3 +345,28 @@ def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset
         assert torch.equal(inputs["target"], batch["future"].long())
     assert not any(p.requires_grad for p in model.tokenizer.parameters())
     assert all(p.requires_grad for p in stage.module.parameters())
+
+
+def test_fusion_with_trust_maps_trains_and_reads_what_inference_computes(
+    trained: Path, dataset: Path, tmp_path: Path
+) -> None:
+    from fsfnet.data.loader import collate
+    from fsfnet.train.stages import FusionStage
+
+    out = tmp_path / "run"
+    for stage in ("tokenizer", "predictor"):
+        shutil.copytree(trained / stage, out / stage)
+    args = ["train", "--data", str(dataset), "--stage", "fusion", "--out", str(out), *SMALL]
+    args += ["--set", "fusion.quality_inputs=true", "--set", "train.fusion_steps=2"]
+    assert main(args) == 0
+    model = FSFNet.load(out / "fusion" / "best.pt", "cpu")
+    assert model.cfg.fusion.quality_inputs
+    batch = collate([OccWindows(dataset, "train", grid=GRID)[0]])
+    stage = FusionStage(model, torch.device("cpu"))
+    for _ in range(2):  # computed, then from the per-window caches
+        quality = stage.inputs(batch)["quality"]
+        _, expected = model.vq_forecast_with_quality(batch["history"])
+        assert expected is not None and quality.shape == (1, 4, 2, *GRID[:2])
+        torch.testing.assert_close(quality, expected, atol=1e-3, rtol=0)  # cached as float16
+    labels = model.forecast(batch["history"].numpy())
+    assert labels.shape == (1, 4, *GRID)

@@ -94,6 +94,23 @@ class FSFNet(nn.Module):
             )
         return probs
 
+    def vq_forecast_with_quality(self, history: Tensor) -> tuple[Tensor, Tensor | None]:
+        """What the fusion reads from VQ-Mamba: :meth:`vq_forecast` (or, for the no-vq
+        ablation, :meth:`constant_vq_forecast`) and, with ``fusion.quality_inputs``, the trust
+        maps ``(B, F, 2, X, Y)`` of ``VQMamba.forecast_with_quality`` (the no-vq fusion gets
+        the coverage map and a reconstruction map of ones: it reads nothing learned)."""
+        history = history.long()
+        if not self.cfg.fusion.quality_inputs:
+            if not self.cfg.fusion.vq_input:
+                return self.constant_vq_forecast(history), None
+            return self.vq_forecast(history), None
+        if not self.cfg.fusion.vq_input:
+            covered = self.vq.coverage(history)  # (B, F, X, Y)
+            quality = torch.stack([covered, torch.ones_like(covered)], dim=2)
+            return self.constant_vq_forecast(history), quality
+        latents, quality = self.vq.forecast_with_quality(history)
+        return self.vq.tokenizer.decode_latents(latents).float().softmax(2), quality
+
     def constant_vq_forecast(self, history: Tensor) -> Tensor:
         """What the ``no-vq`` fusion (``fusion.vq_input=False``) reads in place of VQ-Mamba's
         forecast: uniform probabilities (B, F, 18, X, Y, Z), the same everywhere."""
@@ -199,8 +216,9 @@ class FSFNet(nn.Module):
             if variant == "bevflow":
                 return self.bev_forecast(history, ego_motion), None
             frames = torch.from_numpy(history).to(device)
-            if variant == "fsfnet" and not self.cfg.fusion.vq_input:
-                probs = self.constant_vq_forecast(frames)  # the no-vq ablation reads no VQ
+            quality = None
+            if variant == "fsfnet":  # the no-vq ablation reads no VQ
+                probs, quality = self.vq_forecast_with_quality(frames)
             else:
                 probs = self.vq_forecast(frames)
             if variant == "vq-mamba":
@@ -210,7 +228,7 @@ class FSFNet(nn.Module):
             if variant == "no-fusion":
                 vq = probs.argmax(dim=2)
                 return _to_labels(torch.where(bev_labels != FREE, bev_labels, vq)), None
-            fused, _ = self.fusion(bev_labels, probs)
+            fused, _ = self.fusion(bev_labels, probs, quality=quality)
             if history_traj is not None:
                 past = torch.from_numpy(history_traj).to(device)
                 traj = self.planning(fused.features, past)[0].float().cpu().numpy()

@@ -24,6 +24,11 @@ the batch), so the module works for any number of future frames up to ``cfg.hori
    ``skip_scale * F_p^T + U-Net(...)`` with the U-Net's last layer zero at the start, so
    training starts from the gated coarse fusion and the U-Net learns corrections.
 
+With ``quality_inputs`` (beyond the paper) two trust maps of each future frame enter as well:
+where the BEV-flow warp saw inside the grid (it knows nothing of the band entering the grid)
+and how well the tokenizer reconstructs the warped last frame at that column. They add
+``gate_quality[label] . q`` to either gate and two channels to the U-Net's input.
+
 Loss (Eq. 12): cross-entropy + ``lovasz_weight`` * Lovasz-softmax.
 
 Glossary: b batch, f future frame, n = b * f, c classes (18), x y z grid, d channels.
@@ -62,6 +67,12 @@ class FusionConfig:
     # replaced by a constant (uniform) one, so a table can show what VQ-Mamba brings beyond a
     # U-Net that refines the BEV flow.
     vq_input: bool = True
+    # Beyond the paper: the fusion also reads two trust maps per future frame and column
+    # (``VQMamba.forecast_with_quality``: where the BEV-flow warp saw inside the grid, and how
+    # well the tokenizer reconstructs the warped last frame there), in its gate (a learned
+    # weight per class and map, zero at the start) and as two more U-Net input channels.
+    # False: the paper's inputs only.
+    quality_inputs: bool = False
 
     @classmethod
     def paper(cls) -> FusionConfig:
@@ -72,6 +83,9 @@ class FusionConfig:
         # skip_scale 1: the BEV label leads by under one logit at the start, so the ~100
         # steps of a CPU run can move the U-Net's corrections past it (at 4 they could not)
         return cls(voxel_dim=4, channels=(16, 24, 32, 48, 64), skip_scale=1.0, lovasz_voxels=32_768)
+
+
+QUALITY_MAPS = 2  # trust maps per future frame: BEV-flow coverage, tokenizer reconstruction
 
 
 @dataclass
@@ -176,7 +190,10 @@ class QualityFusion(nn.Module):
         self.embed_vq = nn.Embedding(c, d)
         self.embed_probs = nn.Linear(c, d)
         self.horizon_embed = nn.Embedding(cfg.horizons, cfg.channels[0])
-        self.unet = UNet2D(z * d, cfg.channels)
+        quality = QUALITY_MAPS if cfg.quality_inputs else 0
+        # gate weight of each trust map for the class at the BEV label, at the VQ label
+        self.gate_quality = nn.Parameter(torch.zeros(2, c, quality)) if quality else None
+        self.unet = UNet2D(z * d + quality, cfg.channels)
         self.head = nn.Conv2d(cfg.channels[0], z * c, 1)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)  # type: ignore[arg-type]
@@ -241,13 +258,31 @@ class QualityFusion(nn.Module):
         d = self.cfg.voxel_dim
         return rows.split([1, 1, 1, 1, 1, 1, d, d, d], dim=-1)
 
-    def _gate(self, rows: Tensor, p_vq: Tensor, p_bev: Tensor) -> tuple[Tensor, Tensor]:
-        """The two gates from a voxel's table rows and VQ-Mamba's probability of either label."""
+    def _gate(
+        self,
+        rows: Tensor,
+        p_vq: Tensor,
+        p_bev: Tensor,
+        extra: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """The two gates from a voxel's table rows and VQ-Mamba's probability of either label
+        (``extra``: more logits of either gate, from the trust maps)."""
         at_bev, at_vq, bev_c0, bev_c1, vq_c0, vq_c1 = self._split_rows(rows)[:6]
         p_vq, p_bev = p_vq[..., None], p_bev[..., None]
         w_bev = (at_bev + bev_c0 * p_vq + bev_c1 * p_bev)[..., 0]
         w_vq = (at_vq + vq_c0 * p_vq + vq_c1 * p_bev)[..., 0]
+        if extra is not None:
+            w_bev, w_vq = w_bev + extra[0], w_vq + extra[1]
         return torch.sigmoid(w_bev + self.cfg.gate_init), torch.sigmoid(w_vq + self.cfg.gate_init)
+
+    def _trust_logits(self, bev: Tensor, vq: Tensor, trust: Tensor) -> tuple[Tensor, Tensor]:
+        """``gate_quality[label] . q`` at the BEV and at the VQ label, (N, X, Y, Z) each;
+        ``trust`` is (N, Q, X, Y), the same for every height of a column."""
+        assert self.gate_quality is not None
+        q = trust.permute(0, 2, 3, 1)[:, :, :, None, :]  # (N, X, Y, 1, Q)
+        at_bev = (F.embedding(bev, self.gate_quality[0]) * q).sum(-1)
+        at_vq = (F.embedding(vq, self.gate_quality[1]) * q).sum(-1)
+        return at_bev, at_vq
 
     def class_weights(self, vq: Tensor) -> Tensor:
         """Weights alpha (N, C) of Eq. 9 from the VQ-Mamba labels (N, X, Y, Z)."""
@@ -259,14 +294,17 @@ class QualityFusion(nn.Module):
         vq_probs: Tensor,
         target: Tensor | None = None,
         mask: Tensor | None = None,
+        quality: Tensor | None = None,
     ) -> tuple[FusionOutput, dict[str, Tensor]]:
         """Fuse ``bev_labels`` (B, F, X, Y, Z) with ``vq_probs`` (B, F, 18, X, Y, Z).
 
         ``target`` (B, F, X, Y, Z), when given, yields the losses ``ce``, ``lovasz`` and
         their weighted sum ``loss``; ``mask`` (bool, like ``target``) restricts them to some
-        voxels (e.g. ``mask_camera`` for the Occ3D protocol).
+        voxels (e.g. ``mask_camera`` for the Occ3D protocol). ``quality`` (B, F, 2, X, Y),
+        the trust maps, is required with ``cfg.quality_inputs`` and refused without.
         """
         self._check(bev_labels, vq_probs, target)
+        self._check_quality(quality, vq_probs)
         if not self.cfg.vq_input:
             vq_probs = torch.full_like(vq_probs, 1.0 / NUM_LABELS)
         if mask is not None and (target is None or mask.shape != target.shape):
@@ -286,7 +324,9 @@ class QualityFusion(nn.Module):
         rows = self._voxel_rows(bev, vq, horizon)  # (N, X, Y, Z, 6 + 3 D)
         p_vq = probs.gather(-1, vq[..., None])[..., 0]
         p_bev = probs.gather(-1, bev[..., None])[..., 0]
-        w_bev, w_vq = self._gate(rows, p_vq, p_bev)
+        trust = None if quality is None else quality.reshape(n, -1, x, y).float()  # (N, Q, X, Y)
+        extra = None if trust is None else self._trust_logits(bev, vq, trust)
+        w_bev, w_vq = self._gate(rows, p_vq, p_bev, extra)
         alpha = self.class_weights(vq)  # (N, C)
         fused_bev = alpha.gather(1, bev.reshape(n, -1)).view_as(bev) * (1 - w_bev)
         fused_vq = alpha.gather(1, vq.reshape(n, -1)).view_as(vq) * w_vq
@@ -296,6 +336,8 @@ class QualityFusion(nn.Module):
         voxel = voxel.addcmul_(embed_at_bev, fused_bev[..., None])
         voxel = voxel.addcmul_(embed_at_vq, fused_vq[..., None])  # (N, X, Y, Z, D)
         folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)  # (N, Z * D, X, Y)
+        if trust is not None:
+            folded = torch.cat([folded, trust], dim=1)  # (N, Z * D + Q, X, Y)
         features = self.unet(folded, self.horizon_embed(horizon))  # (N, D0, X, Y)
         # The 1x1 head as a matmul on channels-last features: its (Z * C) outputs land as
         # contiguous (Z, C) rows per column, i.e. channels-last logits without a transpose.
@@ -315,6 +357,17 @@ class QualityFusion(nn.Module):
         target = target.reshape(n, x, y, z)
         mask = None if mask is None else mask.reshape(n, x, y, z)
         return output, fusion_loss(logits.permute(0, 4, 1, 2, 3), target, self.cfg, mask)
+
+    def _check_quality(self, quality: Tensor | None, probs: Tensor) -> None:
+        if not self.cfg.quality_inputs:
+            if quality is not None:
+                raise InputError("quality maps given, but fusion.quality_inputs is off")
+            return
+        b, f, _, x, y, _ = probs.shape
+        expected = (b, f, QUALITY_MAPS, x, y)
+        if quality is None or tuple(quality.shape) != expected:
+            shape = None if quality is None else tuple(quality.shape)
+            raise InputError(f"fusion.quality_inputs needs quality maps {expected}, got {shape}")
 
     def _check(self, bev: Tensor, probs: Tensor, target: Tensor | None) -> None:
         if probs.ndim != 6 or probs.shape[2] != NUM_LABELS:

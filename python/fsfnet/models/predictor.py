@@ -254,9 +254,41 @@ class VQMamba(nn.Module):
         future frame ``(b, F, H, h, w)`` and the share of each token the warp covered."""
         if not self.predictor.cfg.ego_align:
             return {"history_codes": self.tokenizer.encode(history)}
-        frames, covered = self.aligned(history)
+        return self._aligned_inputs(history)[0]
+
+    def _aligned_inputs(self, history: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+        """The ego-aligned predictor inputs, the aligned frames ``(b, F, H, x, y, z)`` and
+        the covered columns ``(b, F, H, x, y)`` (bool) they came from."""
+        frames, covered, cells = self._aligned(history)
         codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
-        return {"history_codes": codes, "covered": covered}
+        return {"history_codes": codes, "covered": covered}, frames, cells
+
+    @torch.no_grad()
+    def forecast_with_quality(self, history: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`forecast_latents` and, per future frame, two maps ``(b, F, 2, x, y)``
+        float32 in [0, 1] that say how far each coarse forecast can be trusted at a column,
+        computed from the history alone:
+
+        0. covered: 1 where the BEV-flow warp of the last history frame into that future
+           frame came from inside the grid, 0 in the band entering the grid (where the warp
+           knows nothing and leaves free space);
+        1. reconstruction: the share of the column's voxels the tokenizer gets right when it
+           codes and decodes that warped last frame (a world it cannot code, it cannot
+           forecast either).
+        """
+        if self.predictor.cfg.ego_align:
+            inputs, frames, cells = self._aligned_inputs(history)
+            codes = inputs["history_codes"]
+        else:
+            inputs = {"history_codes": self.tokenizer.encode(history)}
+            frames, _, cells = self._aligned(history)
+            codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
+        logits, _ = self.predictor(**inputs)
+        last = frames[:, :, -1]  # (b, F, x, y, z)
+        decoded = self.tokenizer.decode(codes[:, :, -1]).argmax(2)  # (b, F, x, y, z)
+        recon = (decoded == last).float().mean(-1)
+        quality = torch.stack([cells[:, :, -1].float(), recon], dim=2)
+        return self.latents_of(logits), quality
 
     @torch.no_grad()
     def target_codes(self, history: Tensor, future: Tensor) -> tuple[dict[str, Tensor], Tensor]:
@@ -281,15 +313,25 @@ class VQMamba(nn.Module):
         """The history seen from each future frame (:mod:`fsfnet.models.ego_align`):
         frames int64 ``(b, F, H, x, y, z)`` and the covered share of every token, float32
         ``(b, F, H, h, w)``, on the device of ``history``."""
+        frames, share, _ = self._aligned(history)
+        return frames, share
+
+    @torch.no_grad()
+    def coverage(self, history: Tensor) -> Tensor:
+        """Trust map 0 of :meth:`forecast_with_quality` alone, float32 ``(b, F, x, y)``."""
+        return self._aligned(history)[2][:, :, -1].float()
+
+    def _aligned(self, history: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`aligned` plus the covered columns themselves, bool ``(b, F, H, x, y)``."""
         from fsfnet.models.ego_align import align_history
 
         steps = self.predictor.cfg.future
         labels = history.detach().to("cpu", torch.uint8).numpy()
         frames, covered = align_history(labels, steps)
         factor = self.tokenizer.cfg.downsample
-        cells = torch.from_numpy(covered).to(history.device, torch.float32)
-        share = F.avg_pool2d(cells.flatten(0, 2), factor).unflatten(0, covered.shape[:3])
-        return torch.from_numpy(frames).to(history.device, torch.long), share
+        cells = torch.from_numpy(covered).to(history.device)
+        share = F.avg_pool2d(cells.float().flatten(0, 2), factor).unflatten(0, covered.shape[:3])
+        return torch.from_numpy(frames).to(history.device, torch.long), share, cells
 
     def forward(self, history: Tensor, future: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Predictor training step on frames ``(b, H, x, y, z)`` and ``(b, F, x, y, z)``

@@ -101,8 +101,9 @@ class FusionStep(nn.Module):
         target: torch.Tensor,
         history_traj: torch.Tensor,
         target_traj: torch.Tensor,
+        quality: torch.Tensor | None = None,
     ) -> tuple[tuple[Any, torch.Tensor], dict[str, torch.Tensor]]:
-        fused, fusion_losses = self.fusion(bev_labels, vq_probs, target)
+        fused, fusion_losses = self.fusion(bev_labels, vq_probs, target, quality=quality)
         features = fused.features.detach() if self.planning_detach else fused.features
         traj, planning_losses = self.planning(features, history_traj, target_traj)
         losses = {f"fusion_{k}": v for k, v in fusion_losses.items() if k != "loss"}
@@ -303,6 +304,7 @@ class FusionStage:
         )
         self._bev: dict[WindowKey, np.ndarray] = {}
         self._latents: dict[WindowKey, torch.Tensor] = {}
+        self._quality: dict[WindowKey, torch.Tensor] = {}
         self.table_lr_scale = train.fusion_table_lr_scale
         self.val_steps = train.fusion_val_steps
 
@@ -317,6 +319,8 @@ class FusionStage:
             fusion.rank_log_weight,
             fusion.skip_scale,
         ]
+        if fusion.gate_quality is not None:
+            tables.append(fusion.gate_quality)
         fast = {id(p) for p in tables}
         rest = [p for p in self.module.parameters() if p.requires_grad and id(p) not in fast]
         return [
@@ -349,28 +353,39 @@ class FusionStage:
         return torch.from_numpy(stacked).to(self.device).long()
 
     @torch.no_grad()
-    def _vq_probs(self, batch: dict[str, Any]) -> torch.Tensor:
-        """VQ-Mamba's forecast (B, F, 18, X, Y, Z), as ``FSFNet.vq_forecast``; the code
-        vectors it decodes are cached per window, so a window seen again only pays for the
-        decoding."""
-        if not self.model.cfg.fusion.vq_input:  # the no-vq ablation: VQ-Mamba is not run
-            return self.model.constant_vq_forecast(_labels(batch, "history", self.device))
+    def _vq_probs(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """VQ-Mamba's forecast (B, F, 18, X, Y, Z) and the trust maps (B, F, 2, X, Y) or None,
+        as ``FSFNet.vq_forecast_with_quality``; the code vectors it decodes (and the maps) are
+        cached per window, so a window seen again only pays for the decoding."""
+        cfg = self.model.cfg.fusion
+        history = _labels(batch, "history", self.device)
+        if not cfg.vq_input:  # the no-vq ablation: VQ-Mamba is not run
+            return self.model.vq_forecast_with_quality(history)
         keys = _keys(batch)
         missing = [i for i, k in enumerate(keys) if k not in self._latents]
         if missing:
-            history = _labels(batch, "history", self.device)[missing]
-            latents = self.vq.forecast_latents(history).cpu()
+            if cfg.quality_inputs:
+                latents, quality = self.vq.forecast_with_quality(history[missing])
+            else:
+                latents, quality = self.vq.forecast_latents(history[missing]), None
             for j, i in enumerate(missing):
-                self._latents[keys[i]] = latents[j]
+                self._latents[keys[i]] = latents[j].cpu()
+                if quality is not None:
+                    self._quality[keys[i]] = quality[j].to("cpu", torch.float16)
         latents = torch.stack([self._latents[k] for k in keys]).to(self.device)
         logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
         # softmax over contiguous rows; returned as the (B, F, 18, X, Y, Z) view of them
-        return torch.softmax(logits, dim=-1).movedim(-1, 2)
+        probs = torch.softmax(logits, dim=-1).movedim(-1, 2)
+        if not cfg.quality_inputs:
+            return probs, None
+        return probs, torch.stack([self._quality[k] for k in keys]).to(self.device).float()
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
+        probs, quality = self._vq_probs(batch)
         return {
             "bev_labels": self._bev_forecast(batch),
-            "vq_probs": self._vq_probs(batch),
+            "vq_probs": probs,
+            "quality": quality,
             "target": _labels(batch, "future", self.device),
             "history_traj": torch.as_tensor(batch["history_traj"]).to(self.device).float(),
             "target_traj": torch.as_tensor(batch["future_traj"]).to(self.device).float(),
@@ -459,6 +474,30 @@ def check_stage_folders(run: StageRun) -> None:
             )
 
 
+# The state-dict prefixes each stage trains.
+STAGE_PARTS: dict[str, tuple[str, ...]] = {
+    "tokenizer": ("vq.tokenizer.",),
+    "predictor": ("vq.predictor.",),
+    "fusion": ("fusion.", "planning."),
+}
+
+
+def _start_state(model: nn.Module, payload: dict[str, Any], stage: str) -> dict[str, Any]:
+    """The checkpoint a stage starts from, for ``model``: the stages before must match it
+    exactly; the parts this stage and later ones train keep the checkpoint's (untrained)
+    weights where the shapes agree, else the model's own start (a later stage may be
+    configured otherwise, e.g. a fusion with trust maps after a plain run)."""
+    untrained = tuple(p for s in STAGES[STAGES.index(stage) :] for p in STAGE_PARTS[s])
+    own = model.state_dict()
+    state = {
+        k: v
+        for k, v in payload["model"].items()
+        if not k.startswith(untrained) or (k in own and own[k].shape == v.shape)
+    }
+    state.update({k: v for k, v in own.items() if k.startswith(untrained) and k not in state})
+    return {**payload, "model": state}
+
+
 def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, FitResult]:
     """Train the named stages in order into ``run.out``; return each stage's result."""
     from fsfnet.data.loader import WindowDataset, collate
@@ -542,7 +581,7 @@ def _stage_trainer(
                 f"stage {stage_name!r} starts from {start}, which does not exist: "
                 f"train the {STAGES[STAGES.index(stage_name) - 1]!r} stage first"
             )
-        load_weights(model, load_checkpoint(start), start)
+        load_weights(model, _start_state(model, load_checkpoint(start), stage_name), start)
     stage = STAGE_TYPES[stage_name](model, ctx.device)
     if hasattr(stage, "begin"):
         stage.begin()

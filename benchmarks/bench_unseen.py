@@ -1,0 +1,136 @@
+"""A trained model on driving worlds it never saw: does FSF-Net stay near its BEV-flow input?
+
+Writes synthetic worlds with other generator settings and seeds than the demo's (denser
+traffic on hillier, rougher ground; sparse traffic with little label noise), evaluates the
+baselines and the learned methods of a checkpoint on them and on the demo's own test scenes,
+and splits each score into the band entering the grid (columns the BEV-flow warp of the
+last frame did not see: it forecasts free space there) and the rest. Nothing here picks a
+checkpoint: the worlds are kept out of training and selection.
+
+    python benchmarks/bench_unseen.py --demo fsfnet-demo            # after `fsfnet demo`
+    python benchmarks/bench_unseen.py --demo D --ablation            # also the no-vq fusion
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from fsfnet.data.occ3d import OccWindows
+from fsfnet.data.synth import generate
+from fsfnet.evaluate.methods import Method, Renamed, build_method, display_name
+from fsfnet.metrics import OccupancyMetrics
+from fsfnet.models.ego_align import align_history
+
+# Generator settings of the unseen worlds (the demo's world is the generator's default).
+WORLDS: dict[str, dict[str, Any]] = {
+    "dense, hilly, rough": {"seed": 911, "density": 2.5, "hills": 1.5, "roughness": 0.3,
+                            "pose_jitter_deg": 1.0},
+    "sparse, clean": {"seed": 912, "density": 0.5, "border_noise": 0.05, "flicker": 0.0,
+                      "holes": 0.0, "hills": 0.3},
+    # the demo's world with classes swapped (road <-> sidewalk, buildings <-> vegetation): a
+    # town laid out unlike any the model saw, the case where learned priors mislead
+    "swapped classes": {"seed": 913, "relabel": {11: 13, 13: 11, 15: 16, 16: 15}},
+}  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--demo", type=Path, required=True, help="output folder of fsfnet demo")
+    parser.add_argument("--scenes", type=int, default=2, help="scenes per unseen world")
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--ablation", action="store_true", help="also the demo's no-vq fusion")
+    parser.add_argument("--out", type=Path, default=Path("runs/unseen"), help="the worlds' data")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    checkpoint = args.demo / "train" / "fusion" / "best.pt"
+    methods: list[Method] = [build_method(n, None) for n in ("copy", "bevflow")]
+    methods += [build_method(n, str(checkpoint), "cpu") for n in ("vq-mamba", "fsfnet")]
+    if args.ablation:
+        no_vq = args.demo / "train" / "no-vq" / "fusion" / "best.pt"
+        methods.append(Renamed("no-vq", build_method("fsfnet", str(no_vq), "cpu")))
+    model_cfg = torch.load(checkpoint, map_location="cpu", weights_only=True)["config"]["data"]
+    grid = tuple(model_cfg["grid"])
+    splits = {"demo test scenes (seen world)": (args.demo / "data", "test")}
+    for name, knobs in WORLDS.items():
+        folder = args.out / name.replace(", ", "-")
+        if not (folder / "gts").is_dir():
+            settings = dict(knobs)
+            relabel = settings.pop("relabel", None)
+            generate(
+                folder,
+                scenes=args.scenes,
+                frames=args.frames,
+                seed=settings.pop("seed"),
+                grid=grid,  # type: ignore[arg-type]
+                split_val=args.scenes,
+                **settings,
+            )
+            if relabel:
+                swap_labels(folder, relabel)
+        splits[f"unseen: {name}"] = (folder, "val")
+    for title, (data, split) in splits.items():
+        windows = OccWindows(data, split, 4, 4, grid=grid)  # type: ignore[arg-type]
+        started = time.perf_counter()
+        tables = score(windows, methods)
+        seconds = time.perf_counter() - started
+        print(f"\n{title}: {(len(windows) + 1) // 2} windows ({seconds:.0f} s)")
+        print(markdown(tables))
+
+
+def swap_labels(folder: Path, mapping: dict[int, int]) -> None:
+    """Rewrite every ``labels.npz`` under ``folder`` with its semantics relabelled."""
+    lookup = np.arange(256, dtype=np.uint8)
+    for old, new in mapping.items():
+        lookup[old] = new
+    for path in folder.glob("gts/*/*/labels.npz"):
+        with np.load(path) as npz:
+            arrays = {key: npz[key] for key in npz.files}
+        arrays["semantics"] = lookup[arrays["semantics"]]
+        np.savez_compressed(path, **arrays)
+
+
+def score(windows: OccWindows, methods: list[Method]) -> dict[str, dict[str, OccupancyMetrics]]:
+    """Per method: OccWorld-protocol metrics on all voxels, on the entering band, on the rest
+    (the two parts under the occ3d protocol's mask, so empty classes are skipped)."""
+    tables = {
+        m.name: {
+            "all": OccupancyMetrics(4),
+            "band": OccupancyMetrics(4, protocol="occ3d"),
+            "rest": OccupancyMetrics(4, protocol="occ3d"),
+        }
+        for m in methods
+    }
+    for index in range(0, len(windows), 2):  # every other window, as the demo scores them
+        sample = windows[index]
+        batch = {k: v[None] for k, v in sample.items() if isinstance(v, np.ndarray)}
+        covered = align_history(batch["history"], 4)[1][:, :, -1]  # (1, F, X, Y)
+        band = np.broadcast_to(~covered[..., None], batch["future"].shape)
+        for method in methods:
+            labels = method.predict(batch).labels
+            parts = tables[method.name]
+            parts["all"].update(labels, batch["future"])
+            parts["band"].update(labels, batch["future"], band)
+            parts["rest"].update(labels, batch["future"], ~band)
+    return tables
+
+
+def markdown(tables: dict[str, dict[str, OccupancyMetrics]]) -> str:
+    head = "| Method | " + " | ".join(f"Next-{h} IoU / mIoU" for h in range(1, 5))
+    lines = [head + " | band Next-4 IoU / mIoU | rest Next-4 IoU / mIoU |", "|---" * 7 + "|"]
+    for name, parts in tables.items():
+        cells = [f"{h.iou:.2f} / {h.miou:.2f}" for h in parts["all"].compute().horizons]
+        for part in ("band", "rest"):
+            last = parts[part].compute().horizons[-1]
+            cells.append(f"{last.iou:.2f} / {last.miou:.2f}")
+        lines.append(f"| {display_name(name)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
