@@ -313,12 +313,7 @@ class FSFNet(nn.Module):
             model.load_state_dict(checkpoint["model"], strict=True)
         except (KeyError, RuntimeError, TypeError, AttributeError) as err:
             raise CheckpointError(f"checkpoint weights do not match the model: {err}") from err
-        bad = nonfinite_tensors(checkpoint["model"])
-        if bad:
-            raise CheckpointError(
-                f"checkpoint holds NaN or inf weights ({', '.join(bad[:3])}"
-                f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
-            )
+        check_finite(checkpoint["model"], "checkpoint")
         stage = checkpoint.get("stage")
         if stage in STAGES:
             model.trained_stages = STAGES[: STAGES.index(stage) + 1]
@@ -370,15 +365,21 @@ class ModelMethod:
         return Prediction(labels=labels, traj=traj)
 
 
-def nonfinite_tensors(state: dict[str, Any]) -> list[str]:
-    """Names of the floating-point tensors of a state dict that hold NaN or inf."""
-    return [
+def check_finite(state: dict[str, Any], what: str) -> None:
+    """Raise :class:`CheckpointError` naming the floating-point tensors of a state dict
+    that hold NaN or inf (``what`` names the checkpoint in the message)."""
+    bad = [
         name
         for name, value in state.items()
         if isinstance(value, Tensor)
         and value.is_floating_point()
         and not bool(torch.isfinite(value).all())
     ]
+    if bad:
+        raise CheckpointError(
+            f"{what} holds NaN or inf weights ({', '.join(bad[:3])}"
+            f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
+        )
 
 
 def estimate_history_traj(history: np.ndarray) -> np.ndarray:

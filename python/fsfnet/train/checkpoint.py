@@ -123,14 +123,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 def load_weights(model: torch.nn.Module, payload: dict[str, Any], path: str | Path) -> None:
     """Load ``payload["model"]`` into ``model`` strictly; a mismatch or a NaN / inf weight
     names the checkpoint."""
-    from fsfnet.models.fsfnet import nonfinite_tensors
+    from fsfnet.models.fsfnet import check_finite
 
-    bad = nonfinite_tensors(payload["model"])
-    if bad:
-        raise CheckpointError(
-            f"checkpoint {path} holds NaN or inf weights ({', '.join(bad[:3])}"
-            f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
-        )
+    check_finite(payload["model"], f"checkpoint {path}")
     try:
         model.load_state_dict(payload["model"], strict=True)
     except RuntimeError as err:
