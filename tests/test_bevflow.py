@@ -6,6 +6,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -513,9 +514,14 @@ def test_thread_counts_share_one_pool() -> None:
     batch = np.stack([HISTORY] * 3)
     bevflow.forecast(batch, threads=2)
     before = os_threads()
-    for threads in (2, 3, 4, 3, 4):  # at most 4 per core: allowed on any machine
-        bevflow.forecast(batch, threads=threads)
-    # one pool lives at a time: at most the largest count more, not the sum of all
+    for _ in range(10):
+        for threads in (2, 3, 4):  # at most 4 per core: allowed on any machine
+            bevflow.forecast(batch, threads=threads)
+    # one pool lives at a time (a replaced pool's threads end a moment later): at most the
+    # largest count more once they have, where keeping every pool would add 90
+    deadline = time.monotonic() + 10
+    while os_threads() - before > 4 and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert os_threads() - before <= 4
 
 
