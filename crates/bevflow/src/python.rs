@@ -125,20 +125,10 @@ fn to_py<'py, T: Element>(
 /// live as long as the pool).
 const THREADS_PER_CORE: usize = 4;
 
-/// A rayon pool of `threads` threads. One pool is kept, the last one asked for, so calls with
-/// ever other counts never pile up threads; `threads` is capped at a few per core.
+/// A rayon pool of `threads` threads (checked by [`check_threads`]). One pool is kept, the
+/// last one asked for, so calls with ever other counts never pile up threads.
 fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
     static POOL: Mutex<Option<Arc<rayon::ThreadPool>>> = Mutex::new(None);
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let cap = THREADS_PER_CORE * cores;
-    if threads > cap {
-        return Err(input_error(
-            "threads",
-            format!(
-                "expected at most {cap} ({THREADS_PER_CORE} per core of {cores}), got {threads}"
-            ),
-        ));
-    }
     let mut cached = POOL
         .lock()
         .map_err(|_| pyo3::exceptions::PyRuntimeError::new_err("thread pool cache poisoned"))?;

@@ -109,7 +109,7 @@ class FSFNet(nn.Module):
             quality = torch.stack([covered, torch.ones_like(covered)], dim=2)
             return self.constant_vq_forecast(history), quality
         latents, quality = self.vq.forecast_with_quality(history)
-        return self.vq.tokenizer.decode_latents(latents).float().softmax(2), quality
+        return self.vq.probs_of(latents), quality
 
     def constant_vq_forecast(self, history: Tensor) -> Tensor:
         """What the ``no-vq`` fusion (``fusion.vq_input=False``) reads in place of VQ-Mamba's

@@ -360,7 +360,11 @@ class VQMamba(nn.Module):
     @torch.no_grad()
     def forecast_probs(self, history: Tensor) -> Tensor:
         """Coarse forecast ``S^_p``: class probabilities ``(b, F, 18, x, y, z)`` (float32)."""
-        return self.tokenizer.decode_latents(self.forecast_latents(history)).float().softmax(2)
+        return self.probs_of(self.forecast_latents(history))
+
+    def probs_of(self, latents: Tensor) -> Tensor:
+        """Code vectors ``(b, F, h, w, c)`` -> decoded class probabilities (float32)."""
+        return self.tokenizer.decode_latents(latents).float().softmax(2)
 
     @torch.no_grad()
     def forecast(self, history: Tensor) -> Tensor:

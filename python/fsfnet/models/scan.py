@@ -80,24 +80,14 @@ def selective_scan(
             u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
         )
     dtype = u.dtype
-    u, delta = u.float(), delta.float()
-    if delta_bias is not None:
-        delta = delta + delta_bias.float()[:, None]
-    if delta_softplus:
-        delta = F.softplus(delta)
+    u, delta = u.float(), _step_sizes(delta, delta_bias, delta_softplus)
     # Time-major layout so that every step touches one contiguous (b * d * n) slice.
     delta_t = delta.permute(2, 0, 1).unsqueeze(-1)  # (l, b, d, 1)
     decay = torch.exp(delta_t * A.float())  # (l, b, d, n)
     drive = (delta * u).permute(2, 0, 1).unsqueeze(-1) * _time_major(B, u.shape[1])
     states = linear_scan(decay, drive, method)  # (l, b, d, n)
-    y = _read_out(states, C)  # (b, d, l)
-    if D is not None:
-        y = y + u * D.float()[:, None]
-    if z is not None:
-        y = y * F.silu(z.float())
-    if return_last_state:
-        return y.to(dtype), states[-1]
-    return y.to(dtype)
+    y = _skip_and_gate(_read_out(states, C), u, D, z).to(dtype)  # (b, d, l)
+    return (y, states[-1]) if return_last_state else y
 
 
 def selective_state_update(
@@ -122,20 +112,35 @@ def selective_state_update(
         raise InputError(
             f"state must be (batch, dim, N) = (batch, {tuple(A.shape)}), got {tuple(state.shape)}"
         )
-    delta = dt.float() + (dt_bias.float() if dt_bias is not None else 0.0)
-    if dt_softplus:
-        delta = F.softplus(delta)
+    delta = _step_sizes(dt, dt_bias, dt_softplus)
     dim = x.shape[1]
     b_step = _time_major(B[..., None], dim)[0]  # (batch, dim or 1, N)
     c_step = _time_major(C[..., None], dim)[0]
     state.mul_(torch.exp(delta[..., None] * A.float()))
     state.add_(delta[..., None] * x.float()[..., None] * b_step)
-    y = (state * c_step).sum(-1)
+    return _skip_and_gate((state * c_step).sum(-1), x.float(), D, z).to(x.dtype)
+
+
+def _per_channel(vector: Tensor, like: Tensor) -> Tensor:
+    """A ``(dim,)`` vector shaped to broadcast along axis 1 of ``like`` (b, dim, ...)."""
+    return vector.float().reshape(-1, *[1] * (like.ndim - 2))
+
+
+def _step_sizes(delta: Tensor, bias: Tensor | None, softplus: bool) -> Tensor:
+    """``delta + bias``, through softplus when asked, in float32."""
+    delta = delta.float()
+    if bias is not None:
+        delta = delta + _per_channel(bias, delta)
+    return F.softplus(delta) if softplus else delta
+
+
+def _skip_and_gate(y: Tensor, u: Tensor, D: Tensor | None, z: Tensor | None) -> Tensor:
+    """``(y + D u) * silu(z)``, each part where given."""
     if D is not None:
-        y = y + x.float() * D.float()
+        y = y + u * _per_channel(D, u)
     if z is not None:
         y = y * F.silu(z.float())
-    return y.to(x.dtype)
+    return y
 
 
 def _read_out(states: Tensor, C: Tensor) -> Tensor:

@@ -368,10 +368,12 @@ class FusionStage:
                 latents, quality = self.vq.forecast_with_quality(history[missing])
             else:
                 latents, quality = self.vq.forecast_latents(history[missing]), None
+            latents = latents.cpu()
+            quality = None if quality is None else quality.to("cpu", torch.float16)
             for j, i in enumerate(missing):
-                self._latents[keys[i]] = latents[j].cpu()
+                self._latents[keys[i]] = latents[j]
                 if quality is not None:
-                    self._quality[keys[i]] = quality[j].to("cpu", torch.float16)
+                    self._quality[keys[i]] = quality[j]
         latents = torch.stack([self._latents[k] for k in keys]).to(self.device)
         logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
         # softmax over contiguous rows; returned as the (B, F, 18, X, Y, Z) view of them
@@ -557,10 +559,10 @@ def _stage_trainer(
     trainer_args = (model, cfg.to_dict(), cfg.train, ctx, stage_dir, log)
     found = newest_intact(stage_dir, stage_name) if run.resume else None
     if found is not None:
-        resume_from = found[0]
+        resume_from, payload = found
         stage = STAGE_TYPES[stage_name](model, ctx.device)
         trainer = Trainer(stage, *trainer_args)
-        trainer.resume(resume_from)
+        trainer.resume(resume_from, payload)  # read once, by newest_intact
         log.drop(stage_name, after_step=trainer.step)  # the steps it trains again
         log.write(
             {"stage": stage_name, "event": "resume", "step": trainer.step, "from": str(resume_from)}

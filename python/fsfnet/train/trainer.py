@@ -173,9 +173,10 @@ class Trainer:
 
     # -- public ---------------------------------------------------------------------------
 
-    def resume(self, path: Path) -> None:
-        """Continue from a checkpoint of this stage: weights, optimizer, schedule, counters."""
-        payload = load_checkpoint(path)
+    def resume(self, path: Path, payload: dict[str, Any] | None = None) -> None:
+        """Continue from a checkpoint of this stage: weights, optimizer, schedule, counters
+        (``payload``: the checkpoint already read from ``path``)."""
+        payload = load_checkpoint(path) if payload is None else payload
         if payload["stage"] != self.stage.name:
             raise CheckpointError(
                 f"cannot resume stage {self.stage.name!r} from {path} (stage {payload['stage']!r})"
