@@ -12,6 +12,7 @@ Usage::
 
     python benchmarks/bench_step_efficiency.py                 # tiny and paper (~5 min)
     python benchmarks/bench_step_efficiency.py --presets tiny
+    python benchmarks/bench_step_efficiency.py --presets tiny --scan loop fused  # before/after
 """
 
 from __future__ import annotations
@@ -45,13 +46,19 @@ def _flops(function: Callable[[], object]) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def measure(preset: str, data: Path, repeats: int, peak: float) -> list[tuple[str, ...]]:
+def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> list[tuple[str, ...]]:
     from fsfnet.data.loader import collate
     from fsfnet.data.occ3d import OccWindows
     from fsfnet.train.stages import STAGE_TYPES
 
     grid = GRIDS[preset]
-    cfg = FSFNetConfig.preset(preset).override([f"data.grid={list(grid)}"])
+    cfg = FSFNetConfig.preset(preset).override(
+        [
+            f"data.grid={list(grid)}",
+            f"tokenizer.scan_method={scan}",
+            f"predictor.scan_method={scan}",
+        ]
+    )
     model = FSFNet(cfg)
     windows = OccWindows(data, "train", grid=grid)
     batch = collate([windows[i] for i in range(cfg.train.batch_size)])
@@ -100,6 +107,12 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=list(GRIDS))
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--scan",
+        nargs="+",
+        default=["auto"],
+        help="selective-scan forms to compare (auto, loop, fused, ...), each a set of rows",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -118,7 +131,11 @@ def main() -> None:
                 split_val=1,
                 progress=False,
             )
-            rows += measure(preset, data, args.repeats, peak)
+            for scan in args.scan:
+                rows += [
+                    (row[0], f"{row[1]}, scan {scan}", *row[2:])
+                    for row in measure(preset, data, args.repeats, peak, scan)
+                ]
     print(
         f"\nsingle-thread float32 torch.mm 512 x 512: {peak:.1f} GFLOP/s "
         f"({args.threads} torch thread(s) for the rows)\n"

@@ -57,7 +57,7 @@ def _inputs(batch=2, dim=3, state=4, length=150, seed=0):
     return u, delta, A, B, C, D, z, bias
 
 
-@pytest.mark.parametrize("method", ["reference", "loop", "chunked"])
+@pytest.mark.parametrize("method", ["reference", "loop", "chunked", "fused"])
 def test_values_equal_numpy_recurrence(method: str) -> None:
     u, delta, A, B, C, D, z, bias = _inputs()  # L = 150 crosses two chunk boundaries
     y = selective_scan(u, delta, A, B, C, D, z, bias, delta_softplus=True, method=method)
@@ -67,7 +67,7 @@ def test_values_equal_numpy_recurrence(method: str) -> None:
 
 
 @pytest.mark.parametrize("form", ["fixed", "grouped"])
-@pytest.mark.parametrize("method", ["reference", "loop", "chunked"])
+@pytest.mark.parametrize("method", ["reference", "loop", "chunked", "fused"])
 def test_mamba_ssm_forms_of_B_and_C_and_the_last_state(method: str, form: str) -> None:
     u, delta, A, _, _, D, z, bias = _inputs(batch=2, dim=6, length=70)
     gen = torch.Generator().manual_seed(5)
@@ -101,7 +101,7 @@ def test_stepping_from_the_last_state_continues_the_scan() -> None:
     torch.testing.assert_close(step, whole[..., 8], rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("method", ["loop", "chunked"])
+@pytest.mark.parametrize("method", ["loop", "chunked", "fused"])
 def test_gradients_equal_reference_autograd(method: str) -> None:
     inputs = _inputs(length=70, seed=1)
     grads = {}
@@ -113,6 +113,51 @@ def test_gradients_equal_reference_autograd(method: str) -> None:
         grads[form] = [t.grad for t in leaves]
     for ref, got in zip(grads["reference"], grads[method], strict=True):
         torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["fixed", "shared", "grouped"])
+def test_fused_gradients_of_every_form_and_of_the_last_state(form: str) -> None:
+    """The Rust backward, through each form of B and C and through the last state too."""
+    u, delta, A, B, C, D, z, bias = _inputs(batch=2, dim=6, length=33, seed=3)
+    gen = torch.Generator().manual_seed(7)
+    shape = {"fixed": (6, 4), "shared": (2, 4, 33), "grouped": (2, 3, 4, 33)}[form]
+    B, C = torch.randn(shape, generator=gen), torch.randn(shape, generator=gen)
+    grads = {}
+    for method in ("reference", "fused"):
+        leaves = [t.clone().requires_grad_(True) for t in (u, delta, A, B, C, D, z, bias)]
+        y, last = selective_scan(
+            *leaves, delta_softplus=True, return_last_state=True, method=method
+        )
+        weights = torch.linspace(-1, 1, y.numel()).reshape(y.shape)
+        ((y * weights).sum() + (last * last).sum()).backward()
+        grads[method] = [t.grad for t in leaves]
+    for ref, got in zip(grads["reference"], grads["fused"], strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_scan_inside_the_mamba_block_matches_the_loop_in_one_and_two_threads() -> None:
+    from fsfnet.models.mamba import Mamba
+
+    torch.manual_seed(0)
+    block = Mamba(8, d_state=4)
+    x = torch.randn(3, 20, 8, requires_grad=True)
+    outs = {}
+    threads = torch.get_num_threads()
+    try:
+        for method, count in (("loop", 1), ("fused", 1), ("fused", 2)):
+            torch.set_num_threads(count)
+            block.scan_method = method
+            x.grad = None
+            block.zero_grad()
+            y = block(x)
+            y.square().sum().backward()
+            outs[method, count] = (y.detach(), x.grad.clone(), block.A_log.grad.clone())
+    finally:
+        torch.set_num_threads(threads)
+    for got, ref in zip(outs["fused", 1], outs["loop", 1], strict=True):
+        torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+    for got, ref in zip(outs["fused", 2], outs["fused", 1], strict=True):
+        assert torch.equal(got, ref)  # the thread count changes no bit
 
 
 @pytest.mark.parametrize("length", [1, 2, 63, 64, 65, 130])
@@ -130,7 +175,9 @@ def test_linear_scan_any_length(method: str, length: int) -> None:
 
 
 def test_auto_dispatch_and_errors() -> None:
-    assert resolve_method("auto", torch.device("cpu")) == "loop"
+    assert resolve_method("auto", torch.device("cpu")) == "fused"
+    with pytest.raises(InputError, match="CPU tensors"):
+        resolve_method("fused", torch.device("meta"))
     with pytest.raises(InputError, match="method"):
         resolve_method("fast", torch.device("cpu"))
     if scan._mamba_ssm_scan is None:

@@ -70,3 +70,47 @@ def forecast(
     ``ego_motion``: ``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies, step k mapping frame
     T-1+k-1 to T-1+k; when given, the motion is not estimated.
     """
+
+def selective_scan_forward(
+    u: NDArray[np.float32],
+    delta: NDArray[np.float32],
+    A: NDArray[np.float32],
+    B: NDArray[np.float32],
+    C: NDArray[np.float32],
+    D: NDArray[np.float32] | None = None,
+    z: NDArray[np.float32] | None = None,
+    delta_bias: NDArray[np.float32] | None = None,
+    delta_softplus: bool = False,
+    threads: int | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Fused selective scan, channels last: ``(y, last_state)``.
+
+    ``u``, ``delta``, ``z``: ``(B, L, D)``; ``A``: ``(D, N)``; ``B``, ``C``: ``(B, L, G, N)``;
+    ``D``, ``delta_bias``: ``(D,)``. ``y`` is ``(B, L, D)``, the last state ``(B, D, N)``.
+    """
+
+def selective_scan_backward(
+    u: NDArray[np.float32],
+    delta: NDArray[np.float32],
+    A: NDArray[np.float32],
+    B: NDArray[np.float32],
+    C: NDArray[np.float32],
+    grad_y: NDArray[np.float32],
+    D: NDArray[np.float32] | None = None,
+    z: NDArray[np.float32] | None = None,
+    delta_bias: NDArray[np.float32] | None = None,
+    delta_softplus: bool = False,
+    grad_last: NDArray[np.float32] | None = None,
+    threads: int | None = None,
+) -> tuple[
+    tuple[
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.float32],
+        NDArray[np.float32],
+    ],
+    tuple[NDArray[np.float32] | None, NDArray[np.float32] | None, NDArray[np.float32] | None],
+]:
+    """Gradients ``(u, delta, A, B, C)`` and ``(D, z, delta_bias)`` (None where not given) of
+    :func:`selective_scan_forward`, given those of ``y`` and of the last state."""

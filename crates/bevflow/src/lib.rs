@@ -18,7 +18,9 @@ pub mod image;
 pub mod matching;
 pub mod ransac;
 pub mod refine;
+pub mod scan;
 pub mod simd;
+pub mod vmath;
 pub mod warp;
 
 #[cfg(feature = "python")]

@@ -83,8 +83,8 @@ class Mamba(nn.Module):
             u,
             delta,
             A,
-            B.transpose(1, 2).contiguous(),  # (b, n, l)
-            C.transpose(1, 2).contiguous(),
+            B.transpose(1, 2),  # (b, n, l), a view
+            C.transpose(1, 2),
             self.D.float(),
             z,
             delta_bias=self.dt_proj.bias.float(),
@@ -102,11 +102,14 @@ def causal_depthwise_conv1d(u: Tensor, weight: Tensor, bias: Tensor | None) -> T
     if u.device.type != "cpu":
         return F.conv1d(u, weight, bias, padding=kernel - 1, groups=u.shape[1])[..., : u.shape[2]]
     length = u.shape[2]
-    padded = F.pad(u, (kernel - 1, 0))  # (b, e, k - 1 + l)
-    out = padded[..., :length] * weight[:, 0, 0, None]
+    # Channels last, as the block holds its activations: the result is a (b, e, l) view of
+    # (b, l, e) memory, which the scan and x_proj read without a copy.
+    padded = F.pad(u.transpose(1, 2), (0, 0, kernel - 1, 0))  # (b, k - 1 + l, e)
+    out = padded[:, :length] * weight[:, 0, 0]
     for k in range(1, kernel):
-        out = torch.addcmul(out, padded[..., k : k + length], weight[:, 0, k, None])
-    return out if bias is None else out + bias[:, None]
+        out = torch.addcmul(out, padded[:, k : k + length], weight[:, 0, k])
+    out = out if bias is None else out + bias
+    return out.transpose(1, 2)
 
 
 class ResidualMamba(nn.Module):

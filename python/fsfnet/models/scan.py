@@ -12,13 +12,17 @@ Forms of the linear recurrence ``h_t = a_t * h_{t-1} + b_t`` (``a``, ``b`` of sh
 - ``"reference"``: a plain Python loop recorded by autograd (slow, obviously right; tests).
 - ``"loop"``: the same loop without autograd, one fused ``addcmul`` per step on a contiguous
   (m,) slice, inside a custom ``autograd.Function`` whose backward is the same loop run in
-  reverse. Fastest on the CPU (see ``benchmarks/bench_vqmamba.py``).
+  reverse. Any device.
 - ``"chunked"``: chunks of ``CHUNK`` steps scanned in parallel (Hillis-Steele, log2 CHUNK
   vectorised steps), then a short loop carrying states across chunks. Few, large kernels:
   the form for accelerators. Same custom backward.
+- ``"fused"``: the whole selective scan, forward and backward, in the Rust engine
+  (:mod:`fsfnet.models.fused_scan`), CPU tensors only: one pass per sequence with the states
+  in cache, where the forms above build ``(l, b, d, n)`` tensors. Fastest on the CPU (see
+  ``benchmarks/bench_scan.py``).
 - ``"mamba_ssm"``: the fused CUDA kernel of the ``mamba_ssm`` package when importable.
 
-``method="auto"`` picks ``mamba_ssm`` or ``chunked`` on CUDA and ``loop`` elsewhere.
+``method="auto"`` picks ``mamba_ssm`` or ``chunked`` on CUDA and ``fused`` on the CPU.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from fsfnet.errors import InputError
+from fsfnet.models.fused_scan import fused_scan, group_major
 
 try:  # optional fused kernel; never required
     from mamba_ssm.ops.selective_scan_interface import (  # type: ignore[import-not-found]
@@ -38,7 +43,7 @@ try:  # optional fused kernel; never required
 except ImportError:  # pragma: no cover - depends on the environment
     _mamba_ssm_scan = None
 
-METHODS = ("auto", "reference", "loop", "chunked", "mamba_ssm")
+METHODS = ("auto", "reference", "loop", "chunked", "fused", "mamba_ssm")
 CHUNK = 64  # chunk length of the parallel form: log2(64) = 6 vectorised steps per chunk
 
 
@@ -80,6 +85,21 @@ def selective_scan(
             u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
         )
     dtype = u.dtype
+    if method == "fused":
+        batch, dim, length = u.shape
+        y, last = fused_scan(
+            u.transpose(1, 2),  # (b, l, d): a view where u came channels last
+            delta.transpose(1, 2),
+            A,
+            group_major(B, dim, batch, length),
+            group_major(C, dim, batch, length),
+            D,
+            None if z is None else z.transpose(1, 2),
+            delta_bias,
+            delta_softplus,
+        )
+        y = y.transpose(1, 2).to(dtype)  # (b, d, l)
+        return (y, last) if return_last_state else y
     u, delta = u.float(), _step_sizes(delta, delta_bias, delta_softplus)
     # Time-major layout so that every step touches one contiguous (b * d * n) slice.
     delta_t = delta.permute(2, 0, 1).unsqueeze(-1)  # (l, b, d, 1)
@@ -189,7 +209,9 @@ def resolve_method(method: str, device: torch.device) -> str:
     if method == "auto":
         if device.type == "cuda":
             return "mamba_ssm" if _mamba_ssm_scan is not None else "chunked"
-        return "loop"
+        return "fused"
+    if method == "fused" and device.type != "cpu":
+        raise InputError(f"method 'fused' runs on CPU tensors, got a {device.type} tensor")
     if method == "mamba_ssm" and (_mamba_ssm_scan is None or device.type != "cuda"):
         raise InputError("method 'mamba_ssm' needs the mamba_ssm package and a CUDA tensor")
     return method

@@ -17,6 +17,8 @@ use crate::homography::Homography;
 use crate::ransac::{find_homography as ransac_core, RansacParams};
 use crate::Grid;
 
+mod scan;
+
 pyo3::import_exception!(fsfnet.errors, InputError);
 
 fn input_error(argument: &str, message: impl std::fmt::Display) -> PyErr {
@@ -30,13 +32,13 @@ impl From<crate::InputError> for PyErr {
 }
 
 /// A borrowed (or, when not contiguous, copied) array with its shape.
-struct Input<'a, T: Clone> {
-    shape: Vec<usize>,
-    data: Cow<'a, [T]>,
+pub(crate) struct Input<'a, T: Clone> {
+    pub(crate) shape: Vec<usize>,
+    pub(crate) data: Cow<'a, [T]>,
 }
 
 /// Borrows `obj` as a numpy array of `T`, any strides; `form` says what was expected.
-fn borrow<'py, T: Element>(
+pub(crate) fn borrow<'py, T: Element>(
     obj: &Bound<'py, PyAny>,
     argument: &'static str,
     form: &str,
@@ -59,7 +61,9 @@ fn borrow<'py, T: Element>(
 /// The shape and the C-order contents of a borrowed array (copied unless C-contiguous:
 /// `as_slice` also accepts Fortran order, whose memory is not in C order). A copy too large
 /// for memory (a broadcast view, say) is a `MemoryError`, never an abort.
-fn contents<'a, T: Element + Copy>(array: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<Input<'a, T>> {
+pub(crate) fn contents<'a, T: Element + Copy>(
+    array: &'a PyReadonlyArrayDyn<'_, T>,
+) -> PyResult<Input<'a, T>> {
     let shape = array.shape().to_vec();
     let data = match array.as_slice() {
         Ok(slice) if array.is_c_contiguous() => Cow::Borrowed(slice),
@@ -111,7 +115,7 @@ fn homography_to_py<'py>(py: Python<'py>, h: &Homography) -> Bound<'py, PyArray2
     Array2::from_shape_fn((3, 3), |(i, j)| h[(i, j)]).into_pyarray(py)
 }
 
-fn to_py<'py, T: Element>(
+pub(crate) fn to_py<'py, T: Element>(
     py: Python<'py>,
     shape: Vec<usize>,
     data: Vec<T>,
@@ -148,7 +152,7 @@ fn pool(threads: usize) -> PyResult<Arc<rayon::ThreadPool>> {
 }
 
 /// `threads`, when given, is 1 to a few per core.
-fn check_threads(threads: Option<usize>) -> PyResult<()> {
+pub(crate) fn check_threads(threads: Option<usize>) -> PyResult<()> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let cap = THREADS_PER_CORE * cores;
     match threads {
@@ -165,7 +169,7 @@ fn check_threads(threads: Option<usize>) -> PyResult<()> {
 }
 
 /// Runs `f` with the GIL released, on `threads` threads when given.
-fn detached<T: Send>(
+pub(crate) fn detached<T: Send>(
     py: Python<'_>,
     threads: Option<usize>,
     f: impl FnOnce() -> crate::Result<T> + Send,
@@ -467,5 +471,7 @@ fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_homography, m)?)?;
     m.add_function(wrap_pyfunction!(forecast, m)?)?;
+    m.add_function(wrap_pyfunction!(scan::selective_scan_forward, m)?)?;
+    m.add_function(wrap_pyfunction!(scan::selective_scan_backward, m)?)?;
     Ok(())
 }

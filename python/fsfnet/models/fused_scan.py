@@ -1,0 +1,81 @@
+"""The selective scan fused in the Rust engine (``scan.rs``), on CPU tensors, as an autograd
+function: one pass per sequence with the states in registers, no ``(b, d, n, l)`` tensors.
+
+Dimension letters as in :mod:`fsfnet.models.scan`; ``g`` groups of ``B`` and ``C``.
+
+The engine computes, channels last (``(b, l, d)``, as a Mamba block holds its activations,
+so views of them pass without a copy), ``y[b, t, d] = (sum_n C[b, t, g, n] x[t, d, n] +
+D[d] u[b, t, d]) * silu(z[b, t, d])`` with ``x[t, d] = exp(dt[t, d] A[d]) x[t - 1, d] +
+dt[t, d] u[b, t, d] B[b, t, g]`` and ``dt = softplus(delta + delta_bias)``, and every
+gradient. The backward recomputes the states rather than keeping them, as the CUDA kernel of
+``mamba_ssm`` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from fsfnet import _bevflow
+
+
+def fused_scan(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None,
+    z: Tensor | None,
+    delta_bias: Tensor | None,
+    delta_softplus: bool,
+) -> tuple[Tensor, Tensor]:
+    """``(y, last_state)`` of float32 CPU tensors: ``u``, ``delta``, ``z`` ``(b, l, d)``,
+    ``A`` ``(d, n)``, ``B``, ``C`` ``(b, l, g, n)``, ``D``, ``delta_bias`` ``(d,)``; ``y``
+    ``(b, l, d)``, the last state ``(b, d, n)``."""
+    y, last = _FusedScan.apply(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    return y, last
+
+
+def group_major(BC: Tensor, dim: int, batch: int, length: int) -> Tensor:
+    """``B`` or ``C`` of any form of :func:`~fsfnet.models.scan.selective_scan` as the
+    engine's float32 ``(b, l, g, n)``: ``(d, n)`` fixed becomes ``g = d`` groups."""
+    BC = BC.float()
+    if BC.ndim == 2:  # (d, n): the same at every step and for every batch element
+        return BC[None, None].expand(batch, length, dim, -1)
+    if BC.ndim == 3:  # (b, n, l): one group
+        return BC.transpose(1, 2).unsqueeze(2)
+    return BC.permute(0, 3, 1, 2)  # (b, g, n, l) -> (b, l, g, n)
+
+
+def _array(t: Tensor | None) -> np.ndarray | None:
+    return None if t is None else t.detach().float().contiguous().numpy()
+
+
+class _FusedScan(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus):  # type: ignore[override]
+        tensors = (u, delta, A, B, C, D, z, delta_bias)
+        y, last = _bevflow.selective_scan_forward(
+            *map(_array, tensors), delta_softplus, torch.get_num_threads()
+        )
+        ctx.save_for_backward(*tensors)
+        ctx.delta_softplus = delta_softplus
+        ctx.set_materialize_grads(False)
+        return torch.from_numpy(y), torch.from_numpy(last)
+
+    @staticmethod
+    def backward(ctx, grad_y, grad_last):  # type: ignore[override]
+        u, delta, A, B, C, D, z, delta_bias = ctx.saved_tensors
+        if grad_y is None:
+            grad_y = torch.zeros_like(u)
+        required, optional = _bevflow.selective_scan_backward(
+            *map(_array, (u, delta, A, B, C, grad_y, D, z, delta_bias)),
+            delta_softplus=ctx.delta_softplus,
+            grad_last=_array(grad_last),
+            threads=torch.get_num_threads(),
+        )
+        grads = [torch.from_numpy(g) for g in required]
+        grads += [None if g is None else torch.from_numpy(g) for g in optional]
+        return (*grads, None)
