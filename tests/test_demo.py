@@ -13,7 +13,7 @@ from fsfnet.demo import _ensure_data
 
 GRID = (32, 32, 16)
 
-METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
+METHODS = ("copy", "bevflow", "bevflow-instances", "vq-mamba", "fsfnet")
 
 
 def test_demo_writes_table_results_and_pictures(
@@ -58,7 +58,7 @@ def test_demo_writes_table_results_and_pictures(
     assert "generating" not in capsys.readouterr().out
 
 
-def test_demo_ablation_reports_the_no_vq_fusion_beside_fsfnet(
+def test_demo_ablation_reports_the_no_vq_and_per_object_fusions_beside_fsfnet(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "demo"
@@ -66,9 +66,16 @@ def test_demo_ablation_reports_the_no_vq_fusion_beside_fsfnet(
     args += ["--train-scenes", "1", "--val-scenes", "1", "--test-scenes", "1", "--frames", "9"]
     args += ["--pictures", "0", "--ablation"]
     assert main(args) == 0
-    assert "FSF-Net w/o VQ-Mamba" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "FSF-Net w/o VQ-Mamba" in printed and "FSF-Net, per-object BEV flow" in printed
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {*METHODS, "no-vq"}
+    assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-instances"}
+    per_object = torch.load(
+        out / "train" / "fsfnet-instances" / "fusion" / "best.pt",
+        map_location="cpu",
+        weights_only=True,
+    )
+    assert per_object["config"]["fusion"]["bev_motion"] == "instances"
     checkpoint = torch.load(
         out / "train" / "no-vq" / "fusion" / "best.pt", map_location="cpu", weights_only=True
     )

@@ -121,6 +121,9 @@ def test_bevflow_method_passes_future_ego_motion(monkeypatch: pytest.MonkeyPatch
     seen.clear()
     build_method("bevflow-cv").predict(batch)
     assert seen["motion"] == "constant-velocity" and "ego_motion" not in seen
+    seen.clear()
+    build_method("bevflow-instances").predict(batch)
+    assert seen["motion"] == "instances" and "ego_motion" not in seen
 
 
 def test_learned_method_needs_a_checkpoint() -> None:
@@ -134,7 +137,7 @@ def test_unknown_method_lists_the_valid_names(checkpoint: str | None) -> None:
         build_method("bogus", checkpoint)
     message = str(info.value)
     assert "needs a checkpoint" not in message
-    for valid in ("copy", "bevflow", "bevflow-cv", "fsfnet", "vq-mamba", "no-fusion"):
+    for valid in ("copy", "bevflow", "bevflow-cv", "bevflow-instances", "fsfnet", "no-fusion"):
         assert valid in message
 
 

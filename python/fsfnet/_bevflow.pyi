@@ -58,7 +58,7 @@ def estimate_homography(
 def forecast(
     history: NDArray[np.uint8],
     steps: int = 4,
-    motion: str = "last-pair",
+    motion: str = "last-pair",  # or "constant-velocity", "instances"
     ego_motion: NDArray[np.float64] | None = None,
     ransac_threshold: float = 1.0,
     seed: int = 0,

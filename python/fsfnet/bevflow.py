@@ -52,7 +52,7 @@ if _cap and _cap.lower() not in ("baseline", "avx2", "avx512"):
         stacklevel=1,
     )
 
-Motion = Literal["last-pair", "constant-velocity"]
+Motion = Literal["last-pair", "constant-velocity", "instances"]
 Model = Literal["homography", "rigid"]
 
 
@@ -263,9 +263,19 @@ def forecast(
         history: uint8 labels ``(T, X, Y, Z)``, or a batch ``(B, T, X, Y, Z)`` forecast in
             parallel; T >= 2 unless ``ego_motion`` is given.
         steps: number of future frames, >= 1.
-        motion: ``"last-pair"`` (the paper: ``H`` between the last two frames) or
+        motion: ``"last-pair"`` (the paper: ``H`` between the last two frames),
             ``"constant-velocity"`` (the median rigid motion of all consecutive pairs, so one
-            bad pair cannot wreck the forecast).
+            bad pair cannot wreck the forecast) or ``"instances"``: the last pair's ``H`` for
+            the scene, and every object of a movable class (car, truck, bus, trailer,
+            construction vehicle, motorcycle, bicycle, pedestrian) that moved between the
+            last two frames carried by its own rigid motion (translation and yaw per frame,
+            kept constant) composed with ``H``. Objects are 8-connected components of one
+            class in the bird's-eye view, matched after ego compensation within 20 cells per
+            frame (8 m at 0.4 m voxels, 16 m/s at 2 Hz: a farther match is not the same
+            object), a factor of 2 in size and the same class; turns are capped at 0.5 rad
+            per frame. Objects that match nothing or move less than a cell per frame stay with the
+            ego motion; the cells a mover leaves take what the previous frame saw there, or
+            become free. Needs T >= 2 even with ``ego_motion``.
         ego_motion: known future ego motion used instead of the estimate: ``steps``
             homographies ``(steps, 3, 3)`` (step k maps frame T-1+k-1 to T-1+k, in pixels)
             or ``steps`` relative ego motions ``(steps, 4, 4)``, ``rel = inv(E[t+1]) @ E[t]``;

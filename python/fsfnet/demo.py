@@ -22,7 +22,12 @@ if TYPE_CHECKING:
     from fsfnet.evaluate.runner import Results
     from fsfnet.train.trainer import FitResult
 
-METHODS = ("copy", "bevflow", "vq-mamba", "fsfnet")
+METHODS = ("copy", "bevflow", "bevflow-instances", "vq-mamba", "fsfnet")
+# The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
+ABLATIONS: dict[str, dict[str, object]] = {
+    "no-vq": {"vq_input": False},  # the U-Net on BEV flow alone
+    "fsfnet-instances": {"bev_motion": "instances"},  # FSF-Net on the per-object BEV flow
+}
 # Share of the training budget per stage (the rest of --minutes goes to data and evaluation).
 # The tokenizer gets the largest share (VQ-Mamba is only as good as its codes); the fusion
 # starts at the BEV-flow forecast and needs its ~100 steps to learn where to correct it.
@@ -60,14 +65,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=1,
-        help="CPU threads of torch (default 1: on a busy 2-core machine one thread trained "
-        "10-15x more steps in the same time than two, which wait for each other)",
+        help="CPU threads of torch (default 1: two make a step 1.0-1.5x faster on an idle "
+        "2-core machine, 2-3x slower when another process holds a core, as torch's threads "
+        "wait for each other after every operation)",
     )
     parser.add_argument(
         "--ablation",
         action="store_true",
-        help="also train the no-vq fusion (VQ-Mamba's input held constant) for as long as the "
-        "main fusion, after it, and report it beside FSF-Net (adds that time to the demo)",
+        help="also train, each for as long as the main fusion and after it, the no-vq fusion "
+        "(VQ-Mamba's input held constant) and the fusion on the per-object BEV flow "
+        "(fusion.bev_motion=instances), and report both beside FSF-Net (adds their time)",
     )
     parser.add_argument(
         "--overwrite",
@@ -121,12 +128,16 @@ def run(args: argparse.Namespace) -> int:
     print(validation_summary(checkpoint))
     print(predictor_summary(out / "train" / "predictor" / "best.pt"))
 
-    ablation = None
+    ablations: dict[str, Path] = {}
     if args.ablation:
         seconds = STAGE_SHARES["fusion"] * _train_seconds(budget, budget)
-        ablation = _train_no_vq(cfg, data, out / "train", args.device, seconds, args.overwrite)
-        print(f"no-vq fusion trained ({time.perf_counter() - started:.0f} s); model: {ablation}")
-    results = _evaluate(cfg, data, out, checkpoint, args, ablation)
+        for name, changes in ABLATIONS.items():
+            ablations[name] = _train_variant(
+                cfg, data, out / "train" / name, args.device, seconds, args.overwrite, changes
+            )
+            elapsed = time.perf_counter() - started
+            print(f"{name} fusion trained ({elapsed:.0f} s); model: {ablations[name]}")
+    results = _evaluate(cfg, data, out, checkpoint, args, ablations)
     print(
         f"\n4D occupancy forecasting on {results.samples} windows of the held-out test scenes "
         f"({results.protocol} protocol: IoU / mIoU in %, mIoU over classes 0..16, "
@@ -154,7 +165,8 @@ def _check_earlier_run(out: Path, overwrite: bool) -> None:
     from fsfnet.train.config import STAGES
     from fsfnet.train.stages import stage_files
 
-    folders = [out / "train" / s for s in STAGES] + [out / "train" / "no-vq" / "fusion"]
+    folders = [out / "train" / s for s in STAGES]
+    folders += [out / "train" / name / "fusion" for name in ABLATIONS]
     earlier = [p for p in (out / "results.json",) if p.is_file()]
     earlier += [p for folder in folders for p in stage_files(folder)]
     if not earlier:
@@ -241,26 +253,32 @@ def _train_seconds(left_s: float, budget_s: float) -> float:
     return max(1.0, min(left_s - 0.08 * budget_s, TRAIN_SHARE * budget_s))
 
 
-def _train_no_vq(
-    cfg: FSFNetConfig, data: Path, out: Path, device: str, seconds: float, overwrite: bool
+def _train_variant(
+    cfg: FSFNetConfig,
+    data: Path,
+    out: Path,
+    device: str,
+    seconds: float,
+    overwrite: bool,
+    fusion_changes: dict[str, object],
 ) -> Path:
-    """The no-vq ablation: the fusion stage again, from the same predictor checkpoint, with
-    VQ-Mamba's input held constant; into ``out/no-vq/fusion``. Returns its best checkpoint."""
+    """The fusion stage again, from the main run's predictor checkpoint (in ``out.parent``),
+    with ``fusion_changes`` to its config; into ``out/fusion``. Returns its best checkpoint."""
     import dataclasses
 
     from fsfnet.train.distributed import init_distributed
     from fsfnet.train.stages import StageRun, run_stages
 
-    no_vq = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, vq_input=False))
+    variant = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, **fusion_changes))
     run = StageRun(
         data,
-        out / "no-vq",
+        out,
         stages=("fusion",),
         overwrite=overwrite,
         time_limits={"fusion": seconds},
-        start=out / "predictor" / "best.pt",
+        start=out.parent / "predictor" / "best.pt",
     )
-    best = run_stages(no_vq, run, init_distributed(device))["fusion"].best
+    best = run_stages(variant, run, init_distributed(device))["fusion"].best
     assert best is not None
     return best
 
@@ -271,7 +289,7 @@ def _evaluate(
     out: Path,
     checkpoint: Path,
     args: argparse.Namespace,
-    ablation: Path | None = None,
+    ablations: dict[str, Path] | None = None,
 ) -> Results:
     from fsfnet.data.occ3d import OccWindows
     from fsfnet.evaluate import report
@@ -282,8 +300,8 @@ def _evaluate(
     test = EveryOther(windows)
     device = None if args.device == "auto" else args.device
     methods: list[Method] = [build_method(name, str(checkpoint), device) for name in METHODS]
-    if ablation is not None:
-        methods.append(Renamed("no-vq", build_method("fsfnet", str(ablation), device)))
+    for name, variant in (ablations or {}).items():
+        methods.append(Renamed(name, build_method("fsfnet", str(variant), device)))
     results = evaluate(test, methods, "occworld", batch_size=2, keep_examples=args.pictures)
     source = {
         "data": data,

@@ -1,6 +1,7 @@
 //! The coarse forecast: the last history frame warped by `H^k`, k = 1..steps, batched over
 //! sequences with rayon. `H` comes from the last pair (the paper), from a robust constant
-//! motion over all pairs, or from known future ego motion.
+//! motion over all pairs, or from known future ego motion; with [`Motion::Instances`] the
+//! moving objects are carried by their own motion on top (see [`crate::instances`]).
 
 use rayon::prelude::*;
 
@@ -9,6 +10,7 @@ use crate::estimate::{estimate_homography, EstimateParams};
 use crate::grid::{check_labels, Grid};
 use crate::heightmap::{height_map_checked, height_map_unchecked};
 use crate::homography::{check_finite, inverse_unscaled, Homography};
+use crate::instances::{background, movers, paste_movers, ObjectParams};
 use crate::warp::warp_frame;
 
 /// Where the motion of the forecast comes from.
@@ -18,6 +20,9 @@ pub enum Motion {
     LastPair,
     /// One rigid motion, the median of the rigid parts of every consecutive pair.
     ConstantVelocity,
+    /// The last pair's homography for the scene, and for every object of a movable class
+    /// that moved between the last two frames its own motion composed with it.
+    Instances,
 }
 
 /// Options of [`forecast`].
@@ -26,6 +31,8 @@ pub struct ForecastParams {
     pub steps: usize,
     pub motion: Motion,
     pub estimate: EstimateParams,
+    /// Limits of the per-object motion of [`Motion::Instances`].
+    pub objects: ObjectParams,
     /// Spread a batch over the current rayon pool; `false`: one sequence after the other on
     /// the calling thread (what one thread means, without handing the work to a pool thread
     /// whose caches are cold). A single sequence always runs on the calling thread.
@@ -38,6 +45,7 @@ impl Default for ForecastParams {
             steps: 4,
             motion: Motion::LastPair,
             estimate: EstimateParams::default(),
+            objects: ObjectParams::default(),
             parallel: true,
         }
     }
@@ -83,33 +91,58 @@ pub fn forecast_into(
             "expected (B, steps, X, Y, Z) voxels",
         ));
     }
-    // the inverse homographies `H^-k` of every step of sequence `b`, its labels checked
-    let inverses = |b: usize, seq: &[u8]| -> Result<Vec<Homography>> {
-        let per_step = match ego {
-            Some(all) => {
+    let v = grid.voxels();
+    // the homographies `H^k` of every step of sequence `b`, its labels checked, and the
+    // last pair's (for the objects' motion; estimated even when the future ego is known)
+    let motions = |b: usize, seq: &[u8]| -> Result<(Vec<Homography>, Option<Homography>)> {
+        let fast = grid.z == 16 && params.motion != Motion::ConstantVelocity;
+        let pair = match (ego, fast) {
+            (None, true) => Some(checked_last_pair(seq, frames, grid, params)?),
+            _ => {
                 check_labels("history", seq)?;
-                cumulative(&all[b * steps..(b + 1) * steps])
-            }
-            None if grid.z == 16 && params.motion == Motion::LastPair => {
-                powers(&checked_last_pair(seq, frames, grid, params)?, steps)
-            }
-            None => {
-                check_labels("history", seq)?;
-                powers(&estimate_motion(seq, frames, grid, params)?, steps)
+                match (ego, params.motion) {
+                    (Some(_), Motion::Instances) | (None, _) => {
+                        Some(estimate_motion(seq, frames, grid, params)?)
+                    }
+                    (Some(_), _) => None,
+                }
             }
         };
-        per_step
+        let per_step = match (ego, pair) {
+            (Some(all), _) => cumulative(&all[b * steps..(b + 1) * steps]),
+            (None, Some(h)) => powers(&h, steps),
+            (None, None) => unreachable!("without ego motion the pair is estimated"),
+        };
+        let pair = pair.filter(|_| params.motion == Motion::Instances);
+        Ok((per_step, pair))
+    };
+    let seq_in = frames * v;
+    let one = |(b, (dst, seq)): (usize, (&mut [u8], &[u8]))| -> Result<()> {
+        let last = &seq[(frames - 1) * v..];
+        let (per_step, pair) = motions(b, seq).map_err(|e| in_sequence(e, b, batch))?;
+        let inverses = per_step
             .iter()
             .map(|g| inverse_unscaled("ego_motion", g))
-            .collect()
-    };
-    let seq_in = frames * grid.voxels();
-    let one = |(b, (dst, seq)): (usize, (&mut [u8], &[u8]))| -> Result<()> {
-        let last = &seq[(frames - 1) * grid.voxels()..];
-        let inverses = inverses(b, seq).map_err(|e| in_sequence(e, b, batch))?;
+            .collect::<Result<Vec<_>>>()
+            .map_err(|e| in_sequence(e, b, batch))?;
         debug_assert_eq!(inverses.len(), steps);
-        for (frame, inv) in dst.chunks_exact_mut(grid.voxels()).zip(inverses) {
-            warp_frame(last, grid, &inv, frame);
+        let frames_out = dst.chunks_exact_mut(v).zip(&inverses);
+        match pair {
+            None => {
+                for (frame, inv) in frames_out {
+                    warp_frame(last, grid, inv, frame);
+                }
+            }
+            Some(pair) => {
+                let prev = &seq[(frames - 2) * v..(frames - 1) * v];
+                let history: Vec<&[u8]> = seq.chunks_exact(v).collect();
+                let (ids, movers) = movers(&history, grid, &pair, &params.objects);
+                let scene = background(prev, last, grid, &pair, &ids, &movers);
+                for (k, (frame, inv)) in frames_out.enumerate() {
+                    warp_frame(&scene, grid, inv, frame);
+                    paste_movers(last, grid, &ids, &movers, &per_step[k], k + 1, frame);
+                }
+            }
         }
         Ok(())
     };
@@ -164,7 +197,11 @@ pub fn check_forecast_input(
             ),
         ));
     }
-    let needed = if ego.is_some() { 1 } else { 2 };
+    let needed = if ego.is_some() && params.motion != Motion::Instances {
+        1
+    } else {
+        2
+    };
     if frames < needed {
         return Err(InputError::new(
             "history",
@@ -231,7 +268,7 @@ pub fn estimate_motion(
         estimate_homography(&h0, &h1, grid.x, grid.y, &params.estimate)
     };
     match params.motion {
-        Motion::LastPair => Ok(estimate(frames - 2)?.0),
+        Motion::LastPair | Motion::Instances => Ok(estimate(frames - 2)?.0),
         Motion::ConstantVelocity => {
             let pairs = (0..frames - 1).map(estimate).collect::<Result<Vec<_>>>()?;
             let rigid: Vec<[f64; 3]> = pairs

@@ -5,6 +5,7 @@
 //! is free. A homography maps a pixel `(u, v, 1)` of one frame to the next, `u` being the
 //! axis-1 index and `v` the axis-0 index, as OpenCV does for an image whose rows are axis 0.
 
+pub mod components;
 pub mod direct;
 pub mod dlt;
 pub mod error;
@@ -15,6 +16,7 @@ pub mod grid;
 pub mod heightmap;
 pub mod homography;
 pub mod image;
+pub mod instances;
 pub mod matching;
 pub mod ransac;
 pub mod refine;

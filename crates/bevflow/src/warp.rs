@@ -26,7 +26,7 @@ const MAGIC: f64 = 6_755_399_441_055_744.0;
 
 /// `x` rounded to the nearest integer (ties to even) when that lies in `0..n`.
 #[inline(always)]
-fn rounded_index(x: f64, n: usize) -> Option<usize> {
+pub(crate) fn rounded_index(x: f64, n: usize) -> Option<usize> {
     if x.is_nan() || x.abs() >= 1e9 {
         return None;
     }

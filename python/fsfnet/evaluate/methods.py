@@ -14,15 +14,17 @@ import numpy as np
 
 from fsfnet.errors import InputError
 
-BASELINES: tuple[str, ...] = ("copy", "bevflow", "bevflow-cv")
+BASELINES: tuple[str, ...] = ("copy", "bevflow", "bevflow-cv", "bevflow-instances")
 DISPLAY_NAMES: dict[str, str] = {
     "copy": "Copy-Paste",
     "bevflow": "BEV-Flow",
     "bevflow-cv": "BEV-Flow (const. vel.)",
+    "bevflow-instances": "BEV-Flow (per object)",
     "vq-mamba": "VQ-Mamba",
     "fsfnet": "FSF-Net",
     "no-fusion": "w/o Quality-Fusion",
     "no-vq": "FSF-Net w/o VQ-Mamba",
+    "fsfnet-instances": "FSF-Net, per-object BEV flow",
     "constant-velocity": "Constant velocity",
     "constant-acceleration": "Constant acceleration",
 }
@@ -120,7 +122,8 @@ def build_method(
 ) -> Method:
     """A forecasting method by name.
 
-    ``copy``, ``bevflow`` and ``bevflow-cv`` need nothing; any other name (``fsfnet``,
+    ``copy``, ``bevflow``, ``bevflow-cv`` and ``bevflow-instances`` (movers carried by their
+    own motion) need nothing; any other name (``fsfnet``,
     ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net ``checkpoint``.
     """
     if name == "copy":
@@ -129,6 +132,8 @@ def build_method(
         return BEVFlow("bevflow", ego_motion=ego_motion)
     if name == "bevflow-cv":
         return BEVFlow("bevflow-cv", motion="constant-velocity", ego_motion=ego_motion)
+    if name == "bevflow-instances":
+        return BEVFlow("bevflow-instances", motion="instances", ego_motion=ego_motion)
     from fsfnet.models.fsfnet import VARIANTS, FSFNet  # lazily: imports torch
 
     learned = tuple(v for v in VARIANTS if v not in BASELINES)

@@ -119,13 +119,15 @@ class FSFNet(nn.Module):
         return torch.full(shape, 1.0 / NUM_LABELS, device=history.device)
 
     def bev_forecast(self, history: np.ndarray, ego_motion: Any = None) -> np.ndarray:
-        """BEV flow: uint8 (B, H, X, Y, Z) -> uint8 (B, F, X, Y, Z), F = ``cfg.data.future``.
+        """BEV flow: uint8 (B, H, X, Y, Z) -> uint8 (B, F, X, Y, Z), F = ``cfg.data.future``,
+        with the motion model ``cfg.fusion.bev_motion``.
 
         ``ego_motion`` (known future ego motion, in any form :func:`fsfnet.bevflow.forecast`
         accepts for a batch) is handed to the engine unchanged.
         """
         kwargs: dict[str, Any] = {} if ego_motion is None else {"ego_motion": ego_motion}
-        labels = bevflow.forecast(history, steps=self.cfg.data.future, **kwargs)
+        motion = self.cfg.fusion.bev_motion
+        labels = bevflow.forecast(history, steps=self.cfg.data.future, motion=motion, **kwargs)
         return np.asarray(labels, dtype=np.uint8)
 
     # ------------------------------------------------------------------ inference

@@ -73,6 +73,16 @@ class FusionConfig:
     # weight per class and map, zero at the start) and as two more U-Net input channels.
     # False: the paper's inputs only.
     quality_inputs: bool = False
+    # The motion model of the BEV-flow input (``bevflow.forecast``'s ``motion``):
+    # "last-pair" is the paper's single homography; "instances" also carries every moving
+    # object of a movable class by its own motion; "constant-velocity" the robust ego model.
+    bev_motion: str = "last-pair"
+
+    def __post_init__(self) -> None:
+        if self.bev_motion not in BEV_MOTIONS:
+            raise InputError(
+                f"fusion.bev_motion must be one of {BEV_MOTIONS}, got {self.bev_motion!r}"
+            )
 
     @classmethod
     def paper(cls) -> FusionConfig:
@@ -85,6 +95,7 @@ class FusionConfig:
         return cls(voxel_dim=4, channels=(16, 24, 32, 48, 64), skip_scale=1.0, lovasz_voxels=32_768)
 
 
+BEV_MOTIONS = ("last-pair", "constant-velocity", "instances")
 QUALITY_MAPS = 2  # trust maps per future frame: BEV-flow coverage, tokenizer reconstruction
 
 

@@ -346,7 +346,8 @@ class FusionStage:
         if missing:
             history = torch.as_tensor(batch["history"])[missing].numpy()
             steps = int(torch.as_tensor(batch["future"]).shape[1])
-            forecast = bevflow.forecast(np.ascontiguousarray(history), steps=steps)
+            motion = self.model.cfg.fusion.bev_motion
+            forecast = bevflow.forecast(np.ascontiguousarray(history), steps=steps, motion=motion)
             for j, i in enumerate(missing):
                 self._bev[keys[i]] = forecast[j]
         stacked = np.stack([self._bev[k] for k in keys])  # (B, F, X, Y, Z) uint8

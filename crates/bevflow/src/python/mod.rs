@@ -375,10 +375,13 @@ fn forecast<'py>(
     let motion = match motion {
         "last-pair" => Motion::LastPair,
         "constant-velocity" => Motion::ConstantVelocity,
+        "instances" => Motion::Instances,
         other => {
             return Err(input_error(
                 "motion",
-                format!("expected \"last-pair\" or \"constant-velocity\", got {other:?}"),
+                format!(
+                    "expected \"last-pair\", \"constant-velocity\" or \"instances\", got {other:?}"
+                ),
             ))
         }
     };
@@ -387,6 +390,7 @@ fn forecast<'py>(
         steps,
         motion,
         estimate,
+        objects: Default::default(),
         // one thread: the calling one (a one-thread pool would only move the work to a core
         // whose caches do not hold the input)
         parallel: threads != Some(1),
