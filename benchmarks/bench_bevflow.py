@@ -3,7 +3,8 @@
 Both forecast 4 future frames from the last two of 4 history frames, on the same synthetic
 drives with known ego motion (flat ground, static boxes of varied heights, moving cars):
 
-- engine: ``fsfnet.bevflow.forecast(history, threads=1)``;
+- engine: ``fsfnet.bevflow.forecast(history, threads=1)``, and with per-object motion
+  (``motion="instances"``), whose cost is printed as a ratio to the plain forecast;
 - OpenCV: NumPy height maps, ORB on the height maps (scaled to 0..255), brute-force Hamming
   matching with cross-check, ``cv2.findHomography(..., cv2.RANSAC, 3.0)``, then
   ``cv2.warpPerspective`` (nearest, border 17) of the last frame by ``H^k``, 4 slices a call.
@@ -204,9 +205,12 @@ MODELS = ("homography", "rigid")
 
 
 def run_pipeline(pipeline: str, history: np.ndarray) -> object:
-    """One 4-step forecast by `pipeline`: "opencv" or an engine model."""
+    """One 4-step forecast by `pipeline`: "opencv", an engine model, or "instances" (the
+    engine's default model with per-object motion)."""
     if pipeline == "opencv":
         return opencv_forecast(history)
+    if pipeline == "instances":
+        return bevflow.forecast(history, threads=1, motion="instances")
     return bevflow.forecast(history, threads=1, model=pipeline)  # type: ignore[arg-type]
 
 
@@ -248,9 +252,9 @@ def compare(
     name: str, drives: list[tuple[np.ndarray, np.ndarray]], repeats: int, count: bool
 ) -> None:
     """Times the pipelines (interleaved, one thread each) and prints their errors."""
-    pipelines = (*MODELS, "opencv")
+    pipelines = (*MODELS, "instances", "opencv")
     ms: dict[str, list[float]] = {p: [] for p in pipelines}
-    errors: dict[str, list[float]] = {p: [] for p in pipelines}
+    errors: dict[str, list[float]] = {p: [] for p in (*MODELS, "opencv")}
     for frames, truth in drives:
         history = frames[:4]
         for p in pipelines:  # warm-up
@@ -279,8 +283,12 @@ def compare(
         c_text = f"{c / 1e6:8.1f}" if c else f"{'-':>8}"
         ratio = f"{base / c:8.1f}" if c and base else f"{'-':>8}"
         print(f"  {label:<20} {median[p]:7.2f} {speed:9.1f} {c_text} {ratio}")
+    print(
+        "  per-object motion (motion='instances') costs "
+        f"{median['instances'] / median['homography']:.2f}x the plain forecast"
+    )
     print("  homography error vs the true ego motion (mean over the grid, cells):")
-    for p in pipelines:
+    for p in (*MODELS, "opencv"):
         label = "opencv" if p == "opencv" else f"engine, {p}"
         print(f"    {label:<20} {summary(errors[p])}")
 

@@ -58,7 +58,7 @@ def scan_inputs(width: int, length: int, state: int, device: torch.device) -> li
 def bench_scan(
     widths: list[int], length: int, state: int, repeats: int, device: torch.device
 ) -> None:
-    methods = ["reference", "loop", "chunked"]
+    methods = ["reference", "loop", "chunked"] + (["fused"] if device.type == "cpu" else [])
     if device.type == "cuda":
         from fsfnet.models import scan
 

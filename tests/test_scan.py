@@ -190,3 +190,20 @@ def test_auto_dispatch_and_errors() -> None:
         selective_scan(u, delta, A, B[:, None].expand(-1, 2, -1, -1), C)
     with pytest.raises(InputError, match="A must be"):
         selective_scan(u, delta, A[:2], B, C)
+
+
+def test_the_engine_scan_names_a_bad_argument() -> None:
+    from fsfnet import _bevflow
+
+    u = np.zeros((2, 5, 3), np.float32)  # (B, L, D)
+    A, BC = -np.ones((3, 4), np.float32), np.zeros((2, 5, 1, 4), np.float32)
+    y, last = _bevflow.selective_scan_forward(u, u, A, BC, BC)
+    assert y.shape == (2, 5, 3) and last.shape == (2, 3, 4)
+    with pytest.raises(InputError, match="A: expected"):
+        _bevflow.selective_scan_forward(u, u, A[:2], BC, BC)
+    with pytest.raises(InputError, match="u: expected a float32 array"):
+        _bevflow.selective_scan_forward(u.astype(np.float64), u, A, BC, BC)
+    with pytest.raises(InputError, match="z: expected"):
+        _bevflow.selective_scan_forward(u, u, A, BC, BC, z=u[:1])
+    with pytest.raises(InputError, match="grad_y: expected"):
+        _bevflow.selective_scan_backward(u, u, A, BC, BC, u[:, :2])

@@ -2,6 +2,7 @@
 //! components of one class, and their shape moments.
 
 use crate::grid::Grid;
+use crate::simd::vectorized;
 
 /// Classes that move on their own (Occ3D-nuScenes): bicycle, bus, car, construction vehicle,
 /// motorcycle, pedestrian, trailer, truck.
@@ -20,15 +21,44 @@ pub fn is_movable(label: u8) -> bool {
 /// The movable class of every column of a frame `(X, Y, Z)`: that of its highest movable
 /// voxel, or [`NONE`].
 pub fn movable_map(vol: &[u8], grid: Grid) -> Vec<u8> {
-    vol.chunks_exact(grid.z)
-        .map(|column| {
-            if !column.iter().fold(false, |any, &l| any | is_movable(l)) {
-                return NONE; // most columns: one pass without early exits, vectorised
-            }
-            let highest = column.iter().rev().copied().find(|&l| is_movable(l));
-            highest.unwrap_or(NONE)
-        })
-        .collect()
+    let mut out = vec![NONE; grid.cells()];
+    if grid.z == 16 {
+        let (columns, _) = vol.as_chunks::<16>();
+        vectorized(
+            #[inline(always)]
+            || {
+                for (o, column) in out.iter_mut().zip(columns) {
+                    *o = highest_movable_16(column);
+                }
+            },
+        );
+    } else {
+        for (o, column) in out.iter_mut().zip(vol.chunks_exact(grid.z)) {
+            *o = highest_movable(column);
+        }
+    }
+    out
+}
+
+/// The label of the highest movable voxel of a column of 16 levels (bottom first), or
+/// [`NONE`]: one bit per level, which compiles to a vector compare and a mask, and the
+/// highest bit set.
+#[inline(always)]
+fn highest_movable_16(column: &[u8; 16]) -> u8 {
+    let mut bits = 0u16;
+    for (level, &label) in column.iter().enumerate() {
+        bits |= u16::from(is_movable(label)) << level;
+    }
+    match bits {
+        0 => NONE,
+        _ => column[15 - bits.leading_zeros() as usize],
+    }
+}
+
+/// [`highest_movable_16`] for any height.
+fn highest_movable(column: &[u8]) -> u8 {
+    let top = column.iter().rposition(|&l| is_movable(l));
+    top.map_or(NONE, |level| column[level])
 }
 
 /// One connected object of a [`movable_map`]: its class and the moments of its cells, in
@@ -177,6 +207,24 @@ mod tests {
 
     #[test]
     fn movable_map_takes_the_highest_movable_voxel() {
+        // columns of 16 levels take the vector path: the same answer as the plain search
+        let mut rng = 12345u32;
+        let vol: Vec<u8> = (0..16 * 500)
+            .map(|_| {
+                rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+                [17, 11, 4, 7, 8, 10, 15][(rng >> 16) as usize % 7]
+            })
+            .collect();
+        let fast = movable_map(
+            &vol,
+            Grid {
+                x: 1,
+                y: 500,
+                z: 16,
+            },
+        );
+        let plain: Vec<u8> = vol.chunks_exact(16).map(highest_movable).collect();
+        assert_eq!(fast, plain);
         let grid = Grid::new("vol", 1, 3, 4).unwrap_or(Grid { x: 1, y: 3, z: 4 });
         let vol = [11, 4, 4, 17, 11, 17, 17, 17, 11, 7, 10, 17];
         assert_eq!(movable_map(&vol, grid), vec![4, NONE, 10]);

@@ -135,7 +135,10 @@ pub fn forecast_into(
             }
             Some(pair) => {
                 let prev = &seq[(frames - 2) * v..(frames - 1) * v];
-                let history: Vec<&[u8]> = seq.chunks_exact(v).collect();
+                // the last three frames at most: two steps average a centroid's jitter; older
+                // ones, seen under the last pair's ego motion, added none (measured)
+                let history: Vec<&[u8]> =
+                    seq.chunks_exact(v).skip(frames.saturating_sub(3)).collect();
                 let (ids, movers) = movers(&history, grid, &pair, &params.objects);
                 let scene = background(prev, last, grid, &pair, &ids, &movers);
                 for (k, (frame, inv)) in frames_out.enumerate() {

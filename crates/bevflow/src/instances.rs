@@ -1,5 +1,5 @@
 //! Per-object motion for the coarse forecast: the objects of the movable classes are found
-//! in the last two frames, matched after ego compensation, and each one that moves is carried
+//! in the last history frames, matched after ego compensation, and each one that moves is carried
 //! by its own rigid motion (translation and yaw per frame, constant) composed with the ego
 //! motion; everything else moves with the ego homography as in the plain forecast. The cells
 //! an object leaves take the background of the previous frame there (warped into the last
@@ -61,10 +61,16 @@ pub fn movers(
     params: &ObjectParams,
 ) -> (Vec<u32>, Vec<Mover>) {
     let n = frames.len();
-    let labelled: Vec<(Vec<u32>, Vec<Component>)> = frames
+    let mut labelled: Vec<(Vec<u32>, Vec<Component>)> = frames
         .iter()
         .map(|f| components(&movable_map(f, grid), grid.x, grid.y))
         .collect();
+    if n < 2 {
+        return (
+            labelled.pop().map(|(ids, _)| ids).unwrap_or_default(),
+            Vec::new(),
+        );
+    }
     // back[m - 1][j]: the component of frame m - 1 matched to component j of frame m, and
     // the step between them
     let back: Vec<Vec<Option<Back>>> = (1..n)
@@ -81,8 +87,7 @@ pub fn movers(
     let ego_turn = rigid_parameters(ego, grid)[0];
     let (s, c) = ego_turn.sin_cos();
     let mut out = Vec::new();
-    let (ids, now) = &labelled[n - 1];
-    for (j, component) in now.iter().enumerate() {
+    for (j, component) in labelled[n - 1].1.iter().enumerate() {
         let Some((_, last_step)) = back[n - 2][j] else {
             continue;
         };
@@ -121,7 +126,8 @@ pub fn movers(
             turn,
         });
     }
-    (ids.clone(), out)
+    let ids = labelled.pop().map(|(ids, _)| ids).unwrap_or_default();
+    (ids, out)
 }
 
 /// A match back in time: the index of the component in the frame before, and the step.
@@ -171,9 +177,9 @@ fn matches(
                 continue;
             };
             let shift = (b.centroid.0 - seen.0, b.centroid.1 - seen.1);
-            let distance = shift.0.hypot(shift.1);
-            if distance <= max_speed {
-                pairs.push((distance, j, i, shift));
+            let squared = shift.0 * shift.0 + shift.1 * shift.1; // no libm call per pair
+            if squared <= max_speed * max_speed {
+                pairs.push((squared.sqrt(), j, i, shift));
             }
         }
     }
@@ -466,6 +472,9 @@ mod tests {
     #[test]
     fn parked_far_or_unmatched_objects_stay_with_the_ego() {
         let parked = scene(&[(rect(5.0, 5.0, 3, 5, 0.0), 4)]);
+        let (id, params) = (Homography::identity(), ObjectParams::default());
+        let (ids, found) = movers(&[&parked], grid(), &id, &params); // one frame: no motion
+        assert!(found.is_empty() && ids.iter().filter(|&&i| i == 0).count() == 15);
         let (_, found) = movers_of(&parked, &parked);
         assert!(found.is_empty());
         // a jump of 30 cells is no car at 2 Hz; a box of another class is another object

@@ -36,31 +36,34 @@ const OPTIONAL: [&str; 3] = ["D", "z", "delta_bias"];
 
 /// The borrowed numpy arrays, which must outlive the [`Arrays`] read from them.
 struct Held<'py> {
-    required: Vec<PyReadonlyArrayDyn<'py, f32>>,
-    optional: Vec<Option<PyReadonlyArrayDyn<'py, f32>>>,
+    required: [PyReadonlyArrayDyn<'py, f32>; 5],
+    optional: [Option<PyReadonlyArrayDyn<'py, f32>>; 3],
 }
 
 fn hold<'py>(
-    required: [&Bound<'py, PyAny>; 5],
-    optional: [Option<&Bound<'py, PyAny>>; 3],
+    [u, delta, a, b, c]: [&Bound<'py, PyAny>; 5],
+    [d, z, bias]: [Option<&Bound<'py, PyAny>>; 3],
 ) -> PyResult<Held<'py>> {
-    let required = required
-        .iter()
-        .zip(REQUIRED)
-        .map(|(obj, name)| borrow::<f32>(obj, name, FORM))
-        .collect::<PyResult<_>>()?;
-    let optional = optional
-        .iter()
-        .zip(OPTIONAL)
-        .map(|(obj, name)| obj.map(|o| borrow::<f32>(o, name, FORM)).transpose())
-        .collect::<PyResult<_>>()?;
+    let required = [
+        borrow::<f32>(u, "u", FORM)?,
+        borrow::<f32>(delta, "delta", FORM)?,
+        borrow::<f32>(a, "A", FORM)?,
+        borrow::<f32>(b, "B", FORM)?,
+        borrow::<f32>(c, "C", FORM)?,
+    ];
+    let optional_array = |obj: Option<&Bound<'py, PyAny>>, name: &'static str| {
+        obj.map(|o| borrow::<f32>(o, name, FORM)).transpose()
+    };
+    let optional = [
+        optional_array(d, "D")?,
+        optional_array(z, "z")?,
+        optional_array(bias, "delta_bias")?,
+    ];
     Ok(Held { required, optional })
 }
 
 fn read<'a>(held: &'a Held<'_>, softplus: bool) -> PyResult<Arrays<'a>> {
-    let [u, delta, a, b, c] = &held.required[..] else {
-        unreachable!("hold borrows five required arrays")
-    };
+    let [u, delta, a, b, c] = &held.required;
     let required = [
         contents(u)?,
         contents(delta)?,
