@@ -40,18 +40,23 @@ pub fn movable_map(vol: &[u8], grid: Grid) -> Vec<u8> {
     out
 }
 
-/// The label of the highest movable voxel of a column of 16 levels (bottom first), or
-/// [`NONE`]: one bit per level, which compiles to a vector compare and a mask, and the
-/// highest bit set.
+/// The label of the highest movable voxel of a column of 16 levels (bottom first, labels at
+/// most 127, as validated ones are), or [`NONE`]: the column as one 128-bit word, the high
+/// bit of each byte set where the label is in 2..=10 and not 8 (byte-wise additions that
+/// never carry from one byte into the next), then the highest byte so marked.
 #[inline(always)]
 fn highest_movable_16(column: &[u8; 16]) -> u8 {
-    let mut bits = 0u16;
-    for (level, &label) in column.iter().enumerate() {
-        bits |= u16::from(is_movable(label)) << level;
-    }
-    match bits {
+    const ONES: u128 = u128::from_le_bytes([1; 16]);
+    const HIGH: u128 = ONES * 0x80;
+    let x = u128::from_le_bytes(*column);
+    let at_least_2 = x + ONES * (0x80 - 2); // high bit set where the byte is >= 2
+    let above_10 = x + ONES * (0x7f - 10); // ... where it is > 10
+    let y = x ^ (ONES * 8);
+    let is_8 = !(((y & !HIGH) + !HIGH) | y | !HIGH); // ... where it is exactly 8
+    let movable = at_least_2 & !above_10 & !is_8 & HIGH;
+    match movable {
         0 => NONE,
-        _ => column[15 - bits.leading_zeros() as usize],
+        _ => column[((127 - movable.leading_zeros()) / 8) as usize],
     }
 }
 
@@ -95,7 +100,15 @@ pub fn components(map: &[u8], rows: usize, cols: usize) -> (Vec<u32>, Vec<Compon
     let mut ids = vec![u32::MAX; map.len()];
     let mut found = Vec::new();
     let mut stack = Vec::new();
-    for start in 0..map.len() {
+    // most cells hold no object: skip eight at a time where all are NONE
+    let (blocks, _) = map.as_chunks::<8>();
+    let occupied = blocks
+        .iter()
+        .enumerate()
+        .filter(|(_, block)| u64::from_le_bytes(**block) != u64::MAX)
+        .flat_map(|(i, _)| i * 8..i * 8 + 8)
+        .chain(blocks.len() * 8..map.len());
+    for start in occupied {
         if map[start] == NONE || ids[start] != u32::MAX {
             continue;
         }
@@ -212,7 +225,7 @@ mod tests {
         let vol: Vec<u8> = (0..16 * 500)
             .map(|_| {
                 rng = rng.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-                [17, 11, 4, 7, 8, 10, 15][(rng >> 16) as usize % 7]
+                ((rng >> 16) % 18) as u8
             })
             .collect();
         let fast = movable_map(

@@ -239,23 +239,21 @@ pub fn background(
     let Some(ego_inv) = ego.try_inverse() else {
         return out;
     };
-    let count = movers.iter().map(|m| m.id as usize + 1).max().unwrap_or(0);
-    let mut is_mover = vec![false; count]; // by component id
-    for m in movers {
-        is_mover[m.id as usize] = true;
-    }
     let z = grid.z;
-    for (cell, &id) in ids.iter().enumerate() {
-        if !is_mover.get(id as usize).copied().unwrap_or(false) {
-            continue;
-        }
-        let (u, v) = ((cell % grid.y) as f64, (cell / grid.y) as f64);
-        let behind = cell_of(&ego_inv, u, v, grid).map(|c| &prev[c * z..][..z]);
-        let clear = behind.filter(|b| !b.iter().any(|&l| is_movable(l)));
-        let column = &mut out[cell * z..][..z];
-        for (k, voxel) in column.iter_mut().enumerate() {
-            if is_movable(*voxel) {
-                *voxel = clear.map_or(FREE, |b| b[k]);
+    for mover in movers {
+        let (u0, u1, v0, v1) = mover.component.bounds; // only its box, not the whole grid
+        for cell in (v0..=v1).flat_map(|v| (u0..=u1).map(move |u| v * grid.y + u)) {
+            if ids[cell] != mover.id {
+                continue;
+            }
+            let (u, v) = ((cell % grid.y) as f64, (cell / grid.y) as f64);
+            let behind = cell_of(&ego_inv, u, v, grid).map(|c| &prev[c * z..][..z]);
+            let clear = behind.filter(|b| !b.iter().any(|&l| is_movable(l)));
+            let column = &mut out[cell * z..][..z];
+            for (k, voxel) in column.iter_mut().enumerate() {
+                if is_movable(*voxel) {
+                    *voxel = clear.map_or(FREE, |b| b[k]);
+                }
             }
         }
     }
@@ -283,14 +281,18 @@ pub fn paste_movers(
         let Some((u_lo, u_hi, v_lo, v_hi)) = target_box(mover, &to_target, grid) else {
             continue;
         };
+        let h = &to_source;
         for v in v_lo..=v_hi {
+            // `to_source (u, v, 1)` stepped along the row: three additions per cell
+            let (uf, vf) = (u_lo as f64, v as f64);
+            let mut p = [0, 1, 2].map(|r| h[(r, 0)] * uf + h[(r, 1)] * vf + h[(r, 2)]);
+            let step = [h[(0, 0)], h[(1, 0)], h[(2, 0)]];
             for u in u_lo..=u_hi {
-                let Some(source) = cell_of(&to_source, u as f64, v as f64, grid) else {
+                let source = source_cell(p, grid);
+                p = [p[0] + step[0], p[1] + step[1], p[2] + step[2]];
+                let Some(source) = source.filter(|&c| ids[c] == mover.id) else {
                     continue;
                 };
-                if ids[source] != mover.id {
-                    continue;
-                }
                 let target = v * grid.y + u;
                 let (src, dst) = (&last[source * z..][..z], &mut frame[target * z..][..z]);
                 for (d, &s) in dst.iter_mut().zip(src) {
@@ -335,6 +337,17 @@ fn target_box(
         return None;
     }
     Some((u_lo as usize, u_hi as usize, v_lo as usize, v_hi as usize))
+}
+
+/// The cell of the homogeneous point `p` (nearest, ties to even), or `None` outside the grid
+/// or at infinity.
+#[inline]
+fn source_cell(p: [f64; 3], grid: Grid) -> Option<usize> {
+    if p[2].abs() < f64::EPSILON {
+        return None;
+    }
+    let w = 1.0 / p[2];
+    Some(rounded_index(p[1] * w, grid.x)? * grid.y + rounded_index(p[0] * w, grid.y)?)
 }
 
 /// The cell `H (u, v)` falls in (nearest, ties to even), or `None` outside the grid.
