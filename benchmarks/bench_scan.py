@@ -21,13 +21,13 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from bench_step_efficiency import GRIDS, small_dataset
 from bench_train import _median_seconds
 from fsfnet.config import FSFNetConfig
 from fsfnet.models import mamba
 from fsfnet.models.fsfnet import FSFNet
 from fsfnet.models.scan import selective_scan
 
-GRIDS = {"tiny": (64, 64, 16), "paper": (200, 200, 16)}
 STAGES = ("tokenizer", "predictor")
 FORMS = ("loop", "fused")
 
@@ -86,21 +86,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    from fsfnet.data.synth import generate
-
     print("| preset | stage | calls | threads | pass | loop ms | fused ms | loop / fused |")
     print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(prefix="fsfnet-bench-scan-") as tmp:
         for preset in args.presets:
-            data = generate(
-                Path(tmp) / preset,
-                scenes=2,
-                frames=9,
-                seed=0,
-                grid=GRIDS[preset],
-                split_val=1,
-                progress=False,
-            )
+            data = small_dataset(Path(tmp) / preset, preset)
             torch.manual_seed(0)
             for stage, calls in recorded_calls(preset, data).items():
                 for threads in args.threads:

@@ -33,6 +33,14 @@ GRIDS = {"tiny": (64, 64, 16), "paper": (200, 200, 16)}
 STAGES = ("tokenizer", "predictor", "fusion")
 
 
+def small_dataset(folder: Path, preset: str) -> Path:
+    """Two synthetic scenes of 9 frames at the preset's grid (one for validation)."""
+    from fsfnet.data.synth import generate
+
+    grid = GRIDS[preset]
+    return generate(folder, scenes=2, frames=9, seed=0, grid=grid, split_val=1, progress=False)
+
+
 def sgemm_gflops(size: int = 512, repeats: int = 20) -> float:
     a, b = torch.randn(size, size), torch.randn(size, size)
     seconds = _median_seconds(lambda: torch.mm(a, b), repeats)
@@ -116,21 +124,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    from fsfnet.data.synth import generate
-
     peak = sgemm_gflops()
     rows = []
     with tempfile.TemporaryDirectory(prefix="fsfnet-bench-steps-") as tmp:
         for preset in args.presets:
-            data = generate(
-                Path(tmp) / preset,
-                scenes=2,
-                frames=9,
-                seed=0,
-                grid=GRIDS[preset],
-                split_val=1,
-                progress=False,
-            )
+            data = small_dataset(Path(tmp) / preset, preset)
             for scan in args.scan:
                 rows += [
                     (row[0], f"{row[1]}, scan {scan}", *row[2:])
