@@ -353,8 +353,10 @@ fn source_cell(p: [f64; 3], grid: Grid) -> Option<usize> {
 /// The cell `H (u, v)` falls in (nearest, ties to even), or `None` outside the grid.
 #[inline]
 fn cell_of(h: &Homography, u: f64, v: f64, grid: Grid) -> Option<usize> {
-    let (su, sv) = apply(h, u, v)?;
-    Some(rounded_index(sv, grid.x)? * grid.y + rounded_index(su, grid.y)?)
+    source_cell(
+        [0, 1, 2].map(|r| h[(r, 0)] * u + h[(r, 1)] * v + h[(r, 2)]),
+        grid,
+    )
 }
 
 #[cfg(test)]
