@@ -21,8 +21,9 @@ motion, in cells); then the engine's batch throughput on 1 and 2 threads.
         [--no-instructions]
     FSFNET_SIMD=baseline python benchmarks/bench_bevflow.py   # the SSE2 code paths only
 
-The drives are a box world made here and, when ``--synth`` > 0, scenes of the project's
-synthetic town (``fsfnet.data.synth``: hills, rough ground, noise, traffic).
+The drives are a box world (``fsfnet.testing.TRAFFIC``, the generator the tests use too) and,
+when ``--synth`` > 0, scenes of the project's synthetic town (``fsfnet.data.synth``: hills,
+rough ground, noise, traffic).
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ from functools import partial
 import cv2
 import numpy as np
 
-from fsfnet import bevflow
-from fsfnet.geometry import homography_from_motion, yaw_pose
+from fsfnet import bevflow, testing
+from fsfnet.geometry import homography_from_motion
 
 FREE = 17
 VOXEL = 0.4
@@ -52,67 +53,10 @@ SHAPE = (200, 200, 16)
 # --- synthetic drives --------------------------------------------------------------------
 
 
-def _render(static: np.ndarray, cars: np.ndarray, t: float, pose: np.ndarray) -> np.ndarray:
-    """Frame at time `t` seen from `pose`: ground, static boxes and cars moving straight."""
-    rows, cols, levels = SHAPE
-    xs = -rows * VOXEL / 2 + VOXEL * (np.arange(rows) + 0.5)
-    ys = -cols * VOXEL / 2 + VOXEL * (np.arange(cols) + 0.5)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    world = (pose @ np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size), np.ones(gx.size)]))[:2]
-    height = np.ones(rows * cols, np.int64)
-    label = np.full(rows * cols, 11, np.int64)
-    moved = cars.copy()
-    moved[:, 0] += t * cars[:, 7] * np.cos(cars[:, 4])
-    moved[:, 1] += t * cars[:, 7] * np.sin(cars[:, 4])
-    for cx, cy, half_length, half_width, yaw, top, cls, *_ in np.concatenate([static, moved]):
-        c, s = np.cos(yaw), np.sin(yaw)
-        dx, dy = world[0] - cx, world[1] - cy
-        inside = (np.abs(c * dx + s * dy) < half_length) & (np.abs(-s * dx + c * dy) < half_width)
-        higher = inside & (top > height)
-        height[higher], label[higher] = int(top), int(cls)
-    vol = np.full((rows * cols, levels), FREE, np.uint8)
-    vol[:, 0] = 11
-    z = np.arange(levels)[None, :]
-    filled = (z >= 1) & (z < height[:, None])
-    vol[filled] = np.broadcast_to(label[:, None], filled.shape)[filled]
-    return vol.reshape(rows, cols, levels)
-
-
-def drive(rng: np.random.Generator, frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """`(T, X, Y, Z)` frames and the `(T - 1, 3, 3)` true grid homographies between them."""
-    n_static, n_cars = 45, 12
-    area = 90.0
-
-    def boxes(n: int, length: tuple[float, float], width: tuple[float, float]) -> np.ndarray:
-        return np.stack(
-            [
-                rng.uniform(-area, area, n),
-                rng.uniform(-area, area, n),
-                rng.uniform(*length, n),
-                rng.uniform(*width, n),
-                rng.uniform(-np.pi, np.pi, n),
-                rng.integers(2, SHAPE[2], n),
-                rng.choice([1, 15, 16], n),
-                np.zeros(n),
-            ],
-            axis=1,
-        )
-
-    static = boxes(n_static, (1.0, 8.0), (1.0, 5.0))
-    cars = boxes(n_cars, (2.0, 2.5), (0.9, 1.1))
-    cars[:, 5], cars[:, 6], cars[:, 7] = 4, 4, rng.uniform(0.0, 10.0, n_cars)  # car, speed
-    speed, yaw_rate = rng.uniform(2.0, 12.0), rng.uniform(-0.35, 0.35)
-    poses, x, y, yaw = [], 0.0, 0.0, 0.0
-    for _ in range(frames):
-        poses.append(yaw_pose(x, y, yaw))
-        yaw += 0.5 * yaw_rate
-        x, y = x + 0.5 * speed * np.cos(yaw), y + 0.5 * speed * np.sin(yaw)
-    e = np.stack(poses)
-    truth = np.stack(
-        [homography_from_motion(r, SHAPE, VOXEL) for r in np.linalg.inv(e[1:]) @ e[:-1]]
-    )
-    frames_ = np.stack([_render(static, cars, 0.5 * t, p) for t, p in enumerate(e)])
-    return frames_, truth
+def drive(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """4 frames `(T, X, Y, Z)` of the traffic box world and the `(T - 1, 3, 3)` true grid
+    homographies between them."""
+    return testing.drive(rng, 4, SHAPE, testing.TRAFFIC)
 
 
 # --- the OpenCV pipeline ------------------------------------------------------------------

@@ -27,8 +27,8 @@ def _half() -> torch.autocast:
 @pytest.mark.parametrize("aligned", [False, True])
 def test_predictor_trains_under_autocast(aligned: bool) -> None:
     torch.manual_seed(0)
-    cfg = dataclasses.replace(PredictorConfig.tiny(), num_codes=64, code_dim=16, ego_align=aligned)
-    predictor = Predictor(cfg)
+    cfg = dataclasses.replace(PredictorConfig.tiny(), ego_align=aligned)
+    predictor = Predictor(cfg, num_codes=64, code_dim=16, history=4, future=4)
     shape = (1, 4, 4, 8, 8) if aligned else (1, 4, 8, 8)
     history = torch.randint(0, 64, shape)
     covered = torch.rand(shape) if aligned else None
@@ -59,9 +59,9 @@ def test_fusion_trains_under_autocast() -> None:
 
 def test_planning_keeps_metre_positions_in_float32() -> None:
     torch.manual_seed(0)
-    head = PlanningHead(PlanningConfig.tiny())
+    head = PlanningHead(PlanningConfig.tiny(), feature_dim=16)
     # the fused features come out of the U-Net in bfloat16 under autocast
-    features = torch.randn(1, 4, head.cfg.feature_dim, 8, 8).bfloat16()
+    features = torch.randn(1, 4, head.feature_dim, 8, 8).bfloat16()
     steps = torch.arange(-3, 1, dtype=torch.float32) * 4.1  # 4.1 m per frame
     history = torch.stack([steps, torch.zeros(4)], dim=-1)[None]
     with _half():

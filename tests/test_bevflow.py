@@ -16,6 +16,7 @@ import pytest
 from fsfnet import bevflow
 from fsfnet.errors import InputError
 from fsfnet.geometry import homography_from_motion, yaw_pose
+from fsfnet.testing import drive
 
 FREE = 17
 VOXEL = 0.4
@@ -75,77 +76,9 @@ def random_labels(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarra
     return rng.integers(0, 18, size=shape, dtype=np.uint8)
 
 
-# --- a synthetic driving scene ---------------------------------------------------------
-
-
-def render(boxes: np.ndarray, pose: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """Frame seen from ego pose `pose`: flat ground (label 11) and oriented boxes."""
-    rows, cols, levels = shape
-    xs = -rows * VOXEL / 2 + VOXEL * (np.arange(rows) + 0.5)
-    ys = -cols * VOXEL / 2 + VOXEL * (np.arange(cols) + 0.5)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size), np.ones(gx.size)])
-    world = (pose @ points)[:2]
-    height = np.ones(rows * cols, np.int64)
-    label = np.full(rows * cols, 11, np.int64)
-    for cx, cy, half_length, half_width, yaw, top, cls in boxes:
-        c, s = np.cos(yaw), np.sin(yaw)
-        dx, dy = world[0] - cx, world[1] - cy
-        inside = (np.abs(c * dx + s * dy) < half_length) & (np.abs(-s * dx + c * dy) < half_width)
-        higher = inside & (top > height)
-        height[higher], label[higher] = int(top), int(cls)
-    vol = np.full((rows * cols, levels), FREE, np.uint8)
-    vol[:, 0] = 11
-    filled = (np.arange(levels)[None, :] >= 1) & (np.arange(levels)[None, :] < height[:, None])
-    vol[filled] = np.broadcast_to(label[:, None], filled.shape)[filled]
-    return vol.reshape(rows, cols, levels)
-
-
-def random_boxes(
-    rng: np.random.Generator,
-    n: int,
-    x_range: tuple[float, float],
-    y_extent: float,
-    max_half_size: tuple[float, float],
-    levels: int,
-) -> np.ndarray:
-    """``n`` random boxes ``(cx, cy, half_length, half_width, yaw, top, label)`` for
-    :func:`render`: centres in ``x_range`` by ``+-y_extent`` metres."""
-    return np.stack(
-        [
-            rng.uniform(*x_range, n),
-            rng.uniform(-y_extent, y_extent, n),
-            rng.uniform(0.8, max_half_size[0], n),
-            rng.uniform(0.8, max_half_size[1], n),
-            rng.uniform(-np.pi, np.pi, n),
-            rng.integers(2, levels, n),
-            rng.choice([1, 4, 10, 15, 16], n),
-        ],
-        axis=1,
-    )
-
-
-def drive(
-    seed: int, frames: int, shape: tuple[int, int, int] = (200, 200, 16)
-) -> tuple[np.ndarray, np.ndarray]:
-    """Frames `(T, X, Y, Z)` of a drive through random boxes and the true grid homographies."""
-    rng = np.random.default_rng(seed)
-    extent = shape[0] * VOXEL
-    boxes = random_boxes(rng, 60, (-extent, extent), extent, (6.0, 4.0), shape[2])
-    speed, yaw_rate = rng.uniform(3.0, 12.0), rng.uniform(-0.3, 0.3)
-    poses, x, y, yaw = [], 0.0, 0.0, 0.0
-    for _ in range(frames):
-        poses.append(yaw_pose(x, y, yaw))
-        yaw += 0.5 * yaw_rate
-        x, y = x + 0.5 * speed * np.cos(yaw), y + 0.5 * speed * np.sin(yaw)
-    e = np.stack(poses)
-    rel = np.linalg.inv(e[1:]) @ e[:-1]
-    truth = np.stack([homography_from_motion(r, shape, VOXEL) for r in rel])
-    return np.stack([render(boxes, p, shape) for p in e]), truth
-
-
 @pytest.fixture(scope="module")
 def drives() -> list[tuple[np.ndarray, np.ndarray]]:
+    """Drives through static boxes (:data:`fsfnet.testing.BOX_WORLD`) and their true motion."""
     return [drive(seed, frames=6) for seed in range(4)]
 
 

@@ -6,8 +6,9 @@ import numpy as np
 
 from fsfnet import bevflow
 from fsfnet.geometry import yaw_pose
+from fsfnet.labels import VOXEL_SIZE as VOXEL
 from fsfnet.models.ego_align import align_history, alignment_homographies
-from test_bevflow import VOXEL, drive, random_boxes, render
+from fsfnet.testing import drive, random_boxes, render
 
 SHAPE = (64, 64, 16)
 

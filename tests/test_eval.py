@@ -303,7 +303,9 @@ def test_data_sizes_default_to_the_checkpoints(dataset: Path, tmp_path: Path) ->
     from fsfnet.evaluate.command import add_arguments, open_data
 
     checkpoint = tmp_path / "model.pt"
-    torch.save({"config": {"data": {"history": 3, "future": 2, "grid": list(GRID)}}}, checkpoint)
+    config = {"data": {"history": 3, "future": 2, "grid": list(GRID)}}
+    layout = {"format": "fsfnet-checkpoint", "version": 1, "stage": "", "step": 0, "epoch": 0}
+    torch.save({**layout, "config": config, "model": {}}, checkpoint)
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     base = ["--data", str(dataset), "--checkpoint", str(checkpoint)]

@@ -13,6 +13,7 @@ import torch
 from fsfnet import bevflow
 from fsfnet.config import FSFNetConfig
 from fsfnet.errors import CheckpointError, InputError
+from fsfnet.evaluate.methods import ModelMethod
 from fsfnet.geometry import homography_from_motion, relative_motion, trajectory_in_frame, yaw_pose
 from fsfnet.labels import FREE
 from fsfnet.models.fsfnet import FSFNet, estimate_history_traj
@@ -137,9 +138,9 @@ def test_known_ego_motion_passes_through_to_bev_flow(monkeypatch: pytest.MonkeyP
     rel = np.tile(np.eye(4), (2, HISTORY + FUTURE - 1, 1, 1))
     rel[:, :, 1, 3] = np.arange(HISTORY + FUTURE - 1)  # tell the steps apart
     batch = {"history": history, "rel_motion": rel, "history_traj": _history_traj(2)}
-    model.method("fsfnet", ego_motion=True).predict(batch)
+    ModelMethod(model, "fsfnet", ego_motion=True).predict(batch)
     np.testing.assert_array_equal(calls[-1]["ego_motion"], rel[:, HISTORY - 1 :])
-    model.method("fsfnet").predict(batch)
+    ModelMethod(model, "fsfnet").predict(batch)
     assert "ego_motion" not in calls[-1]
 
 
@@ -149,14 +150,14 @@ def test_variants_follow_their_definitions() -> None:
     batch = {"history": torch.from_numpy(history), "history_traj": _history_traj(2)}
     bev = model.bev_forecast(history)
     vq = model.vq_forecast(torch.from_numpy(history)).argmax(dim=2).numpy()
-    out = {name: model.method(name).predict(batch) for name in ("bevflow", "vq-mamba")}
+    out = {name: ModelMethod(model, name).predict(batch) for name in ("bevflow", "vq-mamba")}
     np.testing.assert_array_equal(out["bevflow"].labels, bev)
     np.testing.assert_array_equal(out["vq-mamba"].labels, vq)
-    no_fusion = model.method("no-fusion").predict(batch)
+    no_fusion = ModelMethod(model, "no-fusion").predict(batch)
     expected = np.where(bev != FREE, bev, vq)
     np.testing.assert_array_equal(no_fusion.labels, expected)
     assert no_fusion.traj is None and out["bevflow"].traj is None
-    full = model.method("fsfnet").predict(batch)
+    full = ModelMethod(model, "fsfnet").predict(batch)
     assert full.labels.shape == (2, FUTURE, *GRID) and full.labels.dtype == np.uint8
     assert full.traj is not None and full.traj.shape == (2, FUTURE, 2)
     labels, traj = model.forecast(history, return_traj=True, history_traj=_history_traj(2))
@@ -185,8 +186,8 @@ def test_bad_input_is_refused() -> None:
         model.forecast(history.tolist())
     with pytest.raises(InputError, match="variant"):
         model.forecast(history, variant="magic")
-    with pytest.raises(InputError, match="method"):
-        model.method("magic")
+    with pytest.raises(InputError, match="variant"):
+        ModelMethod(model, "magic")
     with pytest.raises(InputError, match="return_traj"):
         model.forecast(history, return_traj=True, variant="vq-mamba")
     with pytest.raises(InputError, match="feature_dim"):
@@ -224,7 +225,7 @@ def test_paper_fusion_and_planning_on_a_full_grid() -> None:
     # One forward at the paper's sizes (one future frame) on the CPU: shapes and the start
     # from the gated coarse fusion and the constant-velocity trajectory.
     torch.manual_seed(0)
-    fusion, planning = QualityFusion(FusionConfig.paper()), PlanningHead(PlanningConfig.paper())
+    fusion, planning = QualityFusion(FusionConfig.paper()), PlanningHead(PlanningConfig.paper(), 32)
     gen = torch.Generator().manual_seed(0)
     bev = torch.randint(0, 18, (1, 1, 200, 200, 16), generator=gen)
     probs = torch.softmax(torch.randn(1, 1, 18, 200, 200, 16, generator=gen), dim=2)
@@ -307,10 +308,10 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
         "predictor": ("ego_align", "voxel_loss", "voxel_crop", "decode"),
         "fusion": ("vq_input",),
         "planning": ("extrapolation", "correction_speed"),
-        "train": ("predictor_copy_lr_scale",),
     }.items():
         for key in keys:
             del data[part][key]
+    del data["train"]["predictor"]["fast_lr_scale"]
     old = FSFNetConfig.from_dict(data)
     assert (old.predictor.ego_align, old.predictor.voxel_loss, old.predictor.decode) == (
         False,
@@ -319,7 +320,7 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
     )
     assert old.fusion.vq_input and old.planning.extrapolation == "constant-velocity"
     assert old.planning.correction_speed == 0.0
-    assert old.train.predictor_copy_lr_scale == 1.0
+    assert old.train.predictor.fast_lr_scale == 1.0
     # the presets use the new forms
     tiny = FSFNetConfig.preset("tiny")
     assert tiny.predictor.ego_align and tiny.planning.extrapolation == "constant-acceleration"

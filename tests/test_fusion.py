@@ -92,13 +92,12 @@ def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
     bev, probs, _ = _inputs(b=1, f=3, seed=3)
     b, f, c, x, y, z = probs.shape
     horizon = torch.arange(f).repeat(b)
-    with torch.no_grad():
-        gates = fusion.gate(
-            bev.reshape(-1, x, y, z),
-            probs.argmax(2).reshape(-1, x, y, z),
-            probs.reshape(-1, c, x, y, z),
-            horizon,
-        )
+    bev, vq = bev.reshape(-1, x, y, z), probs.argmax(2).reshape(-1, x, y, z)
+    probs_last = probs.reshape(-1, c, x, y, z).movedim(1, -1)
+    p_vq = probs_last.gather(-1, vq[..., None])[..., 0]
+    p_bev = probs_last.gather(-1, bev[..., None])[..., 0]
+    with torch.no_grad():  # the gate at the BEV label and at the VQ label
+        gates = fusion._gate(fusion._voxel_rows(bev, vq, horizon), p_vq, p_bev)
     for w in gates:
         assert w.shape == (b * f, x, y, z)
         assert float(w.min()) >= 0.0

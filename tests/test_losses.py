@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from fsfnet.errors import InputError
-from fsfnet.losses import cross_entropy, lovasz_grad, lovasz_softmax
+from fsfnet.losses import lovasz_grad, lovasz_softmax
 
 
 def _extension_by_integral(errors: np.ndarray, fg: np.ndarray) -> float:
@@ -74,8 +74,6 @@ def test_ignore_and_mask_drop_voxels() -> None:
     keep = ignored[0] != 3
     expected = lovasz_softmax(probs[..., keep], ignored[..., keep])
     torch.testing.assert_close(lovasz_softmax(probs, ignored, ignore=3), expected)
-    ce = cross_entropy(logits, labels, mask=mask)
-    torch.testing.assert_close(ce, F.cross_entropy(logits[..., mask[0]], labels[..., mask[0]]))
     assert float(lovasz_softmax(logits, labels, max_voxels=10, from_logits=True)) > 0
 
 

@@ -59,3 +59,27 @@ def test_cli_reports_file_errors_in_one_line(
     err = capsys.readouterr().err
     assert code == 2
     assert "error" in err and "Traceback" not in err
+
+
+def test_a_config_of_the_earlier_layout_reads_as_the_same_config() -> None:
+    # Written by `fsfnet demo` before the stage schedules were dataclasses and the sizes
+    # that follow from others (tokenizer.height, predictor.history ...) left the parts.
+    from fsfnet.config import FSFNetConfig, StageSchedule
+
+    old = FSFNetConfig.load(Path(__file__).parent / "fixtures/config-before-stage-schedules.json")
+    assert old.train.tokenizer == StageSchedule(epochs=1000, steps=200, lr=0.002)
+    assert old.train.predictor == StageSchedule(1000, 100, 0.002, fast_lr_scale=30.0)
+    assert old.train.fusion == StageSchedule(1000, 100, 0.003, fast_lr_scale=10.0, val_steps=20)
+    assert (old.data.grid, old.train.val_batches, old.train.batch_size) == ((64, 64, 16), 3, 2)
+    assert "height" not in old.to_dict()["tokenizer"]
+    assert FSFNetConfig.from_dict(old.to_dict()) == old
+    # the flat names still work on the command line; the derived sizes say where they come from
+    tiny = FSFNetConfig.preset("tiny")
+    assert tiny.override(["train.fusion_lr=5e-4"]).train.fusion.lr == 5e-4
+    assert tiny.override(["train.fusion.lr=5e-4"]).train.fusion.lr == 5e-4
+    with pytest.raises(fsfnet.InputError, match=r"follows data\.grid"):
+        tiny.override(["tokenizer.height=8"])
+    with pytest.raises(fsfnet.InputError, match="group of fields"):
+        tiny.override(["train.fusion=1"])
+    with pytest.raises(fsfnet.InputError, match=r"train\.fusion\.lr must be > 0"):
+        tiny.override(["train.fusion.lr=0"])

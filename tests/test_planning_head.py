@@ -22,7 +22,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def _head(seed: int = 0) -> PlanningHead:
     torch.manual_seed(seed)
-    return PlanningHead(PlanningConfig.tiny())
+    return PlanningHead(PlanningConfig.tiny(), feature_dim=16)
 
 
 def _straight_history(b: int, speed: float = 2.0) -> torch.Tensor:
@@ -34,7 +34,7 @@ def _straight_history(b: int, speed: float = 2.0) -> torch.Tensor:
 def test_untrained_head_is_its_extrapolation() -> None:
     head = _head()
     assert head.cfg.extrapolation == "constant-acceleration"
-    features = torch.randn(2, 3, head.cfg.feature_dim, 8, 8)
+    features = torch.randn(2, 3, head.feature_dim, 8, 8)
     traj, losses = head(features, _straight_history(2))
     assert traj.shape == (2, 3, 2)
     assert losses == {}
@@ -49,10 +49,12 @@ def test_untrained_head_is_its_extrapolation() -> None:
     assert torch.allclose(constant_acceleration(history, 2), by_hand)
     assert torch.allclose(head(features[:1], history)[0][:, :2], by_hand)
     np.testing.assert_allclose(numpy_constant_acceleration(history.numpy(), 2), by_hand.numpy())
-    cv_head = PlanningHead(dataclasses.replace(head.cfg, extrapolation="constant-velocity"))
+    cv_head = PlanningHead(
+        dataclasses.replace(head.cfg, extrapolation="constant-velocity"), head.feature_dim
+    )
     assert torch.allclose(cv_head(features[:1], history)[0][:, :2], constant_velocity(history, 2))
     with pytest.raises(InputError, match="extrapolation"):
-        PlanningHead(dataclasses.replace(head.cfg, extrapolation="magic"))
+        PlanningHead(dataclasses.replace(head.cfg, extrapolation="magic"), head.feature_dim)
 
 
 def test_an_ego_standing_still_keeps_standing() -> None:
@@ -60,14 +62,14 @@ def test_an_ego_standing_still_keeps_standing() -> None:
     assert head.cfg.correction_speed == 0.5
     torch.nn.init.normal_(head.out.weight, std=0.1)
     torch.nn.init.normal_(head.out.bias, std=0.1)  # a trained-looking offset
-    features = torch.randn(3, 2, head.cfg.feature_dim, 8, 8)
+    features = torch.randn(3, 2, head.feature_dim, 8, 8)
     history = torch.cat(
         [_straight_history(1, 0.0), _straight_history(1, 0.25), _straight_history(1, 2.0)]
     )
     traj, _ = head(features, history)
     base = constant_acceleration(history, 2)
     assert torch.allclose(traj[0], base[0])  # still: no correction
-    free = PlanningHead(dataclasses.replace(head.cfg, correction_speed=0.0))
+    free = PlanningHead(dataclasses.replace(head.cfg, correction_speed=0.0), head.feature_dim)
     free.load_state_dict(head.state_dict())
     full, _ = free(features, history)
     assert not torch.allclose(full[0], base[0])  # the offset the gate removes
@@ -78,7 +80,7 @@ def test_an_ego_standing_still_keeps_standing() -> None:
 def test_loss_and_gradients_reach_features_and_every_parameter() -> None:
     head = _head(1)
     torch.nn.init.normal_(head.out.weight, std=0.1)  # open the path through the decoder
-    features = torch.randn(2, 4, head.cfg.feature_dim, 6, 6, requires_grad=True)
+    features = torch.randn(2, 4, head.feature_dim, 6, 6, requires_grad=True)
     target = torch.randn(2, 4, 2)
     traj, losses = head(features, _straight_history(2), target)
     expected = ((traj - target) ** 2).sum(-1).mean()
@@ -103,7 +105,7 @@ def test_loss_decreases_when_the_scene_decides_the_turn() -> None:
     gen = torch.Generator().manual_seed(3)
     b, f = 8, 3
     turn = torch.where(torch.arange(b) % 2 == 0, 1.0, -1.0)  # +1 left, -1 right
-    features = torch.randn(b, f, head.cfg.feature_dim, 6, 6, generator=gen) * 0.1
+    features = torch.randn(b, f, head.feature_dim, 6, 6, generator=gen) * 0.1
     features[:, :, 0] += turn[:, None, None, None]
     ahead = torch.arange(1, f + 1, dtype=torch.float32) * 2.0
     target = torch.stack([ahead.expand(b, f), turn[:, None] * 0.5 * ahead**2 / 2.0], dim=-1)
@@ -124,7 +126,7 @@ def test_loss_decreases_when_the_scene_decides_the_turn() -> None:
 
 def test_bad_inputs_are_refused() -> None:
     head = _head()
-    features = torch.randn(1, 2, head.cfg.feature_dim, 4, 4)
+    features = torch.randn(1, 2, head.feature_dim, 4, 4)
     with pytest.raises(InputError, match="features"):
         head(features[:, :, :3], _straight_history(1))
     with pytest.raises(InputError, match="history_traj"):
@@ -134,4 +136,4 @@ def test_bad_inputs_are_refused() -> None:
     with pytest.raises(InputError, match="target_traj"):
         head(features, _straight_history(1), torch.zeros(1, 3, 2))
     with pytest.raises(InputError, match="horizons"):
-        head(torch.randn(1, 9, head.cfg.feature_dim, 4, 4), _straight_history(1))
+        head(torch.randn(1, 9, head.feature_dim, 4, 4), _straight_history(1))

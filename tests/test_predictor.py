@@ -11,18 +11,31 @@ from fsfnet.errors import InputError
 from fsfnet.models.predictor import Predictor, PredictorConfig, VQMamba
 from fsfnet.models.tokenizer import TokenizerConfig
 
+# The sizes a predictor takes from the tokenizer (64 codes of width 16) and the data.
+SIZES = {"num_codes": 64, "code_dim": 16, "history": 4, "future": 4}
+
 
 def _small(**changes: object) -> PredictorConfig:
-    """The tiny predictor at 64 codes, in the paper's form unless ``ego_align=True``."""
-    fields: dict[str, object] = {"num_codes": 64, "code_dim": 16, "ego_align": False, **changes}
+    """The tiny predictor, in the paper's form unless ``ego_align=True``."""
+    fields: dict[str, object] = {"ego_align": False, **changes}
     return dataclasses.replace(PredictorConfig.tiny(), **fields)
+
+
+def _predictor(cfg: PredictorConfig, **sizes: int) -> Predictor:
+    return Predictor(cfg, **{**SIZES, **sizes})
+
+
+def _vq(
+    tokenizer: TokenizerConfig, predictor: PredictorConfig, height: int, future: int = 4
+) -> VQMamba:
+    return VQMamba(tokenizer, predictor, height=height, history=4, future=future)
 
 
 def test_paper_preset_shapes() -> None:
     torch.manual_seed(0)
     cfg = PredictorConfig.paper()
-    assert (cfg.history, cfg.future, cfg.num_codes, len(cfg.channels)) == (4, 4, 512, 3)
-    predictor = Predictor(cfg)
+    assert len(cfg.channels) == 3
+    predictor = Predictor(cfg, num_codes=512, code_dim=128, history=4, future=4)
     history = torch.randint(0, 512, (1, 4, 50, 50))
     future = torch.randint(0, 512, (1, 4, 50, 50))
     with torch.no_grad():
@@ -34,7 +47,7 @@ def test_paper_preset_shapes() -> None:
 
 def test_loss_decreases_and_predict_returns_codes() -> None:
     torch.manual_seed(1)
-    predictor = Predictor(_small())
+    predictor = _predictor(_small())
     history = torch.randint(0, 64, (2, 4, 12, 12))
     future = history.roll(1, dims=3)  # a learnable map: the last frame shifted
     optimizer = torch.optim.Adam(predictor.parameters(), lr=5e-3)
@@ -60,7 +73,7 @@ def test_seeded_runs_are_repeatable() -> None:
 
     def run() -> list[float]:
         torch.manual_seed(4)
-        predictor = Predictor(_small(orders=("row", "col")))
+        predictor = _predictor(_small(orders=("row", "col")))
         optimizer = torch.optim.SGD(predictor.parameters(), lr=0.1)
         seen = []
         for _ in range(2):
@@ -77,9 +90,9 @@ def test_seeded_runs_are_repeatable() -> None:
 def test_vq_mamba_targets_and_forecast_probs() -> None:
     torch.manual_seed(5)
     tok_cfg = dataclasses.replace(
-        TokenizerConfig.tiny(), height=8, num_codes=64, code_dim=16, dead_threshold=0.0
+        TokenizerConfig.tiny(), num_codes=64, code_dim=16, dead_threshold=0.0
     )
-    model = VQMamba(tok_cfg, _small()).eval()
+    model = _vq(tok_cfg, _small(), height=8).eval()
     torch.testing.assert_close(model.predictor.embed.weight, model.tokenizer.quantizer.codebook)
     frames = torch.randint(0, 18, (1, 8, 16, 16, 8))
     history, future = frames[:, :4], frames[:, 4:]
@@ -88,23 +101,21 @@ def test_vq_mamba_targets_and_forecast_probs() -> None:
     assert torch.equal(history_codes, model.tokenizer.encode(history))  # causal temporal Mamba
     assert torch.equal(model.history_inputs(history)["history_codes"], history_codes)
     assert torch.equal(future_codes, model.tokenizer.encode(frames)[:, 4:])
-    logits, losses = model(history, future)
+    logits, losses = model.predictor(future_codes=future_codes, **inputs)
     assert logits.shape == (1, 4, 64, 4, 4) and "loss" in losses
     probs = model.forecast_probs(history)
     assert probs.shape == (1, 4, 18, 16, 16, 8)
     torch.testing.assert_close(probs.sum(2), torch.ones(1, 4, 16, 16, 8))
     expected = model.tokenizer.decode(model.predictor.predict(history_codes)).argmax(2)
-    assert torch.equal(model.forecast(history), expected)
-    with pytest.raises(InputError, match="match"):
-        VQMamba(tok_cfg, _small(num_codes=32))
+    assert torch.equal(probs.argmax(2), expected)
 
 
 def test_copy_prior_starts_at_copying_the_last_codes_and_learns() -> None:
     torch.manual_seed(6)
     history = torch.randint(0, 64, (2, 4, 8, 8))
-    copying = Predictor(_small(copy_prior=8.0))
+    copying = _predictor(_small(copy_prior=8.0))
     assert torch.equal(copying.predict(history), history[:, -1:].expand(2, 4, 8, 8))
-    uniform = Predictor(_small(copy_prior=0.0))
+    uniform = _predictor(_small(copy_prior=0.0))
     assert float((uniform.predict(history) == history[:, -1:]).float().mean()) < 0.2
     _, losses = copying(history, history[:, :4])
     losses["loss"].backward()
@@ -122,7 +133,7 @@ def _tokenizer_cfg() -> TokenizerConfig:
 
 def test_aligned_predictor_predicts_each_future_frame_from_its_own_view() -> None:
     torch.manual_seed(7)
-    predictor = Predictor(_small(ego_align=True, copy_prior=8.0))
+    predictor = _predictor(_small(ego_align=True, copy_prior=8.0))
     codes = torch.randint(0, 64, (2, 4, 4, 8, 8))  # (b, f, t, h, w)
     covered = torch.rand(2, 4, 4, 8, 8)
     # the copy bonus starts at the last frame seen from each future frame
@@ -153,7 +164,7 @@ def test_aligned_vq_mamba_targets_are_the_codes_it_forecasts_from() -> None:
     frames = torch.from_numpy(_constant_drive(0, 0.05).astype("int64"))[None]
     frames = frames[:, :, 8:56, 8:56]  # (1, 7, 48, 48, 16)
     history, future = frames[:, :4], frames[:, 4:7]
-    model = VQMamba(_tokenizer_cfg(), _small(ego_align=True, future=3)).eval()
+    model = _vq(_tokenizer_cfg(), _small(ego_align=True), height=16, future=3).eval()
     inputs, future_codes = model.target_codes(history, future)
     assert inputs["history_codes"].shape == (1, 3, 4, 12, 12)
     assert inputs["covered"].shape == (1, 3, 4, 12, 12)
@@ -171,8 +182,7 @@ def test_aligned_vq_mamba_targets_are_the_codes_it_forecasts_from() -> None:
 
 def test_expected_decoding_decodes_the_mean_code_vector() -> None:
     torch.manual_seed(9)
-    tok_cfg = dataclasses.replace(_tokenizer_cfg(), height=8)
-    model = VQMamba(tok_cfg, _small(decode="expected")).eval()
+    model = _vq(_tokenizer_cfg(), _small(decode="expected"), height=8).eval()
     history = torch.randint(0, 18, (1, 4, 16, 16, 8))
     logits, _ = model.predictor(model.tokenizer.encode(history))
     weights = logits.softmax(2)  # (b, f, k, h, w)
@@ -187,4 +197,4 @@ def test_expected_decoding_decodes_the_mean_code_vector() -> None:
         model.forecast_probs(history), model.tokenizer.decode(codes).float().softmax(2)
     )
     with pytest.raises(InputError, match="decode"):
-        Predictor(_small(decode="mode"))
+        _predictor(_small(decode="mode"))

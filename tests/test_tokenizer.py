@@ -30,8 +30,12 @@ def _iou(pred: torch.Tensor, truth: torch.Tensor) -> float:
 
 def _small_config(**changes: object) -> TokenizerConfig:
     # 8 heights, no dead-code restarts: one 4 x 4 x 4 batch holds only 64 latent vectors.
-    base = dataclasses.replace(TokenizerConfig.tiny(), height=8, dead_threshold=0.0)
+    base = dataclasses.replace(TokenizerConfig.tiny(), dead_threshold=0.0)
     return dataclasses.replace(base, **changes)
+
+
+def _tokenizer(cfg: TokenizerConfig) -> Tokenizer:
+    return Tokenizer(cfg, height=8)
 
 
 def test_paper_preset_shapes_on_a_full_sequence() -> None:
@@ -53,7 +57,7 @@ def test_tiny_tokenizer_overfits_one_batch_far_above_copying() -> None:
     gen = torch.Generator().manual_seed(0)
     frames = _boxes(gen, 4, 16, 8, 3)[None]  # (1, 4, 16, 16, 8)
     copy_iou = sum(_iou(frames[:, t - 1], frames[:, t]) for t in range(1, 4)) / 3
-    tokenizer = Tokenizer(_small_config())
+    tokenizer = _tokenizer(_small_config())
     optimizer = torch.optim.Adam(tokenizer.parameters(), lr=5e-3)
     first = None
     for _ in range(100):
@@ -74,14 +78,14 @@ def test_temporal_mamba_is_causal_and_can_be_ablated() -> None:
     torch.manual_seed(1)
     gen = torch.Generator().manual_seed(1)
     frames = _boxes(gen, 6, 16, 8, 3)[None]
-    tokenizer = Tokenizer(_small_config()).eval()
+    tokenizer = _tokenizer(_small_config()).eval()
     torch.testing.assert_close(tokenizer.encode(frames)[:, :4], tokenizer.encode(frames[:, :4]))
     latents = tokenizer.latents(frames)
     later = frames.clone()
     later[:, 5] = 17
     assert torch.equal(tokenizer.latents(later)[:, :5], latents[:, :5])
     assert not torch.equal(tokenizer.latents(later)[:, 5], latents[:, 5])
-    plain = Tokenizer(_small_config(temporal_mamba=False))
+    plain = _tokenizer(_small_config(temporal_mamba=False))
     assert len(plain.temporal) == 0
     codes = plain.eval().encode(frames)
     assert codes.shape == (1, 6, 4, 4) and codes.dtype == torch.int64
@@ -94,7 +98,7 @@ def test_seeded_training_is_repeatable_and_state_round_trips() -> None:
 
     def run() -> tuple[list[float], Tokenizer]:
         torch.manual_seed(3)
-        tokenizer = Tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
+        tokenizer = _tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
         optimizer = torch.optim.Adam(tokenizer.parameters(), lr=1e-3)
         history = []
         for _ in range(3):
@@ -107,13 +111,13 @@ def test_seeded_training_is_repeatable_and_state_round_trips() -> None:
 
     (first, model), (second, _) = run(), run()
     assert first == second
-    twin = Tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
+    twin = _tokenizer(_small_config(dead_threshold=1.0, lovasz_voxels=500))
     twin.load_state_dict(model.state_dict())
     assert torch.equal(twin.eval().encode(frames), model.eval().encode(frames))
 
 
 def test_bad_frames_raise_input_error() -> None:
-    tokenizer = Tokenizer(_small_config())
+    tokenizer = _tokenizer(_small_config())
     with pytest.raises(InputError, match="int64"):
         tokenizer(torch.zeros(1, 2, 16, 16, 8, dtype=torch.uint8))
     with pytest.raises(InputError, match="divisible"):
@@ -125,7 +129,7 @@ def test_bad_frames_raise_input_error() -> None:
 def test_train_crop_cuts_training_batches_only() -> None:
     torch.manual_seed(6)
     frames = torch.randint(0, 18, (1, 2, 16, 16, 8))
-    tokenizer = Tokenizer(_small_config(train_crop=8))
+    tokenizer = _tokenizer(_small_config(train_crop=8))
     logits, _ = tokenizer(frames)
     assert logits.shape == (1, 2, 18, 8, 8, 8)
     with torch.no_grad():
@@ -133,7 +137,7 @@ def test_train_crop_cuts_training_batches_only() -> None:
 
 
 def test_balanced_cross_entropy_weights_match_hand_computation() -> None:
-    tokenizer = Tokenizer(_small_config(ce_balance=0.5))
+    tokenizer = _tokenizer(_small_config(ce_balance=0.5))
     labels = torch.tensor([17] * 12 + [4] * 3 + [11])  # shares 12/16, 3/16, 1/16
     weights = tokenizer._class_weights(labels)
     assert weights is not None
@@ -142,14 +146,14 @@ def test_balanced_cross_entropy_weights_match_hand_computation() -> None:
     expected = raw * 16 / (raw * [12, 3, 1]).sum()
     np.testing.assert_allclose(weights[[17, 4, 11]].numpy(), expected, rtol=1e-5)
     assert float((weights[labels]).mean()) == pytest.approx(1.0)
-    assert Tokenizer(_small_config(ce_balance=0.0))._class_weights(labels) is None
+    assert _tokenizer(_small_config(ce_balance=0.0))._class_weights(labels) is None
 
 
 def test_head_layout_gain_and_height_bias() -> None:
     torch.manual_seed(7)
     for head in ("table", "conv"):
         cfg = _small_config(class_head=head, height_bias=True, logit_gain=3.0)
-        tokenizer = Tokenizer(cfg).eval()
+        tokenizer = _tokenizer(cfg).eval()
         last = tokenizer.decoder.net[-1]
         with torch.no_grad():  # head silent: the logits are the biases alone
             last.weight.zero_()
@@ -161,18 +165,18 @@ def test_head_layout_gain_and_height_bias() -> None:
         expected = tokenizer.class_bias[:, None] + 3.0 * tokenizer.height_bias.t()  # (18, z)
         torch.testing.assert_close(logits[0, 1, :, 5, 9], expected.detach())
     with pytest.raises(InputError, match="class_head"):
-        Tokenizer(_small_config(class_head="mlp"))
+        _tokenizer(_small_config(class_head="mlp"))
 
 
 def test_zero_initialised_temporal_mamba_starts_as_identity() -> None:
     torch.manual_seed(8)
     frames = torch.randint(0, 18, (1, 3, 16, 16, 8))
-    zero = Tokenizer(_small_config(temporal_zero_init=True)).eval()
-    plain = Tokenizer(_small_config(temporal_mamba=False)).eval()
+    zero = _tokenizer(_small_config(temporal_zero_init=True)).eval()
+    plain = _tokenizer(_small_config(temporal_mamba=False)).eval()
     plain.load_state_dict(zero.state_dict(), strict=False)  # same encoder, no temporal layers
     with torch.no_grad():
         torch.testing.assert_close(zero.latents(frames), plain.latents(frames))
         assert not torch.equal(
-            Tokenizer(_small_config(temporal_zero_init=False)).latents(frames),
-            Tokenizer(_small_config(temporal_mamba=False)).latents(frames),
+            _tokenizer(_small_config(temporal_zero_init=False)).latents(frames),
+            _tokenizer(_small_config(temporal_mamba=False)).latents(frames),
         )

@@ -98,7 +98,7 @@ def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
         assert payload["optimizer"] is not None and payload["scheduler"] is not None
         config = FSFNetConfig.from_dict(payload["config"])
         assert config.data == _config().data and config.tokenizer == _config().tokenizer
-        assert config.train.fusion_steps == 2
+        assert config.train.fusion.steps == 2
     fusion_val = next(r for r in log if r["stage"] == "fusion" and r["split"] == "val")
     assert {"bevflow_miou", "vq_miou", "planning_l2"} <= fusion_val.keys()
 
@@ -136,7 +136,7 @@ def test_fusion_tables_learn_at_their_own_rate() -> None:
     model = FSFNet(_config())
     stage = FusionStage(model, torch.device("cpu"))
     tables, rest = stage.param_groups(1e-3)
-    scale = _config().train.fusion_table_lr_scale
+    scale = _config().train.fusion.fast_lr_scale
     assert scale > 1 and tables["lr"] == pytest.approx(1e-3 * scale) and rest["lr"] == 1e-3
     assert any(p is model.fusion.gate_pair for p in tables["params"])
     grouped = [id(p) for p in tables["params"] + rest["params"]]
@@ -150,7 +150,7 @@ def test_predictor_copy_bonus_learns_at_its_own_rate() -> None:
     model = FSFNet(_config())
     stage = PredictorStage(model, torch.device("cpu"))
     copy, rest = stage.param_groups(1e-3)
-    scale = _config().train.predictor_copy_lr_scale
+    scale = _config().train.predictor.fast_lr_scale
     assert scale > 1 and copy["lr"] == pytest.approx(1e-3 * scale) and rest["lr"] == 1e-3
     assert copy["params"] == [model.predictor.copy_logit]
     grouped = [id(p) for p in copy["params"] + rest["params"]]
@@ -290,7 +290,7 @@ def test_bad_training_settings_are_input_errors(
     assert main([*args, "--set", "train.schedule=linear"]) == 2
     assert "train.schedule" in capsys.readouterr().err
     assert main([*args, "--set", "train.nonsense=1"]) == 2
-    for field in ("train.seed=100000000000000000000000", "train.tokenizer_steps=10000000000"):
+    for field in ("train.seed=100000000000000000000000", "train.tokenizer.steps=10000000000"):
         assert main([*args, "--set", field]) == 2
         assert field.split("=")[0] in capsys.readouterr().err
     config = tmp_path / "latin1.json"

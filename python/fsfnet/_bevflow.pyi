@@ -1,9 +1,10 @@
 """The native BEV-flow engine (Rust, PyO3). Use :mod:`fsfnet.bevflow`, its documented wrapper.
 
-Every function releases the GIL while Rust runs, accepts arrays of any strides (non
-C-contiguous input is copied) and raises :class:`fsfnet.errors.InputError` naming the argument
-on bad input. Homographies map a pixel ``(u, v, 1)`` = (axis-1 index, axis-0 index) of one
-frame to the next.
+Every function releases the GIL while Rust runs and accepts arrays of any strides (non
+C-contiguous input is copied). The engine checks every argument, once: a wrong dtype, shape,
+value, or a scalar of the wrong type (a bool is no number) raises
+:class:`fsfnet.errors.InputError` naming the argument. Homographies map a pixel ``(u, v, 1)``
+= (axis-1 index, axis-0 index) of one frame to the next.
 """
 
 import numpy as np
@@ -17,6 +18,8 @@ __all__ = [
     "flow",
     "forecast",
     "height_map",
+    "selective_scan_backward",
+    "selective_scan_forward",
     "warp",
 ]
 
@@ -67,7 +70,8 @@ def forecast(
 ) -> NDArray[np.uint8]:
     """``(steps, X, Y, Z)`` (or ``(B, steps, X, Y, Z)``) forecast of a ``(B?, T, X, Y, Z)`` history.
 
-    ``ego_motion``: ``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies, step k mapping frame
+    ``ego_motion``: ``(steps, 3, 3)`` homographies (for every sequence) or ``(B, steps, 3, 3)``
+    (one list per sequence; only with a batch history of the same ``B``), step k mapping frame
     T-1+k-1 to T-1+k; when given, the motion is not estimated.
     """
 

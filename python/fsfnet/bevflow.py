@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from fsfnet import _bevflow
+from fsfnet.arrays import host
 from fsfnet.errors import InputError
 from fsfnet.geometry import homography_from_motion
 from fsfnet.labels import VOXEL_SIZE
@@ -56,23 +57,15 @@ Motion = Literal["last-pair", "constant-velocity", "instances"]
 Model = Literal["homography", "rigid"]
 
 
-def _host(value: object) -> object:
-    """A torch tensor (any device) as a numpy array, without this module importing torch."""
-    if type(value).__module__.startswith("torch"):
-        return value.detach().cpu().numpy()  # type: ignore[attr-defined]
-    return value
-
-
-def _uint8(value: ArrayLike, name: str, form: str) -> np.ndarray:
-    array = np.asarray(_host(value))
-    if array.dtype != np.uint8:
-        raise InputError(f"{name}: expected {form} of dtype uint8, got dtype {array.dtype}")
-    return array
+def _array(value: ArrayLike) -> np.ndarray:
+    """``value`` as a numpy array, its dtype kept (the engine checks it)."""
+    return np.asarray(host(value))
 
 
 def _float64(value: ArrayLike, name: str, form: str) -> np.ndarray:
+    """``value`` as a C-contiguous float64 array (any real dtype converts)."""
     try:
-        array = np.asarray(_host(value))
+        array = np.asarray(host(value))
     except (TypeError, ValueError) as error:
         raise InputError(f"{name}: expected {form}, got {type(value).__name__}") from error
     if array.dtype.kind not in "fiu":
@@ -80,22 +73,8 @@ def _float64(value: ArrayLike, name: str, form: str) -> np.ndarray:
     return np.ascontiguousarray(array, dtype=np.float64)
 
 
-def _count(value: object, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise InputError(f"{name}: expected an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise InputError(f"{name}: expected an integer >= {minimum}, got {value}")
-    return int(value)
-
-
-def _name(value: object, name: str) -> str:
-    """A string option (the engine says which values it takes)."""
-    if not isinstance(value, str):
-        raise InputError(f"{name}: expected a string, got {value!r}")
-    return value
-
-
 def _positive(value: object, name: str) -> float:
+    """``value`` as a finite float > 0: for ``voxel_size``, which the engine never sees."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise InputError(f"{name}: expected a number > 0, got {value!r}")
     number = float(value)
@@ -114,7 +93,7 @@ def height_map(vol: ArrayLike) -> np.ndarray:
         uint8 ``(..., X, Y)``: 1 + index of the highest non-free voxel of each column,
         0 for an empty column.
     """
-    return _bevflow.height_map(_uint8(vol, "vol", "labels (..., X, Y, Z)"))
+    return _bevflow.height_map(_array(vol))
 
 
 def find_homography(
@@ -145,10 +124,10 @@ def find_homography(
     return _bevflow.find_homography(
         _float64(src_pts, "src_pts", form),
         _float64(dst_pts, "dst_pts", form),
-        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
-        max_iters=_count(max_iters, "max_iters", 1),
+        ransac_threshold=ransac_threshold,
+        max_iters=max_iters,
         confidence=float(confidence),
-        seed=_count(seed, "seed", 0),
+        seed=seed,
         refine=bool(refine),
     )
 
@@ -180,13 +159,8 @@ def estimate_homography(
         ``(H, inlier_ratio)``; the identity and 0.0 when the maps carry too little structure
         or the fit is not a plausible ego motion (never a wild matrix).
     """
-    form = "a height map (X, Y)"
     return _bevflow.estimate_homography(
-        _uint8(h0, "h0", form),
-        _uint8(h1, "h1", form),
-        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
-        seed=_count(seed, "seed", 0),
-        model=_name(model, "model"),
+        _array(h0), _array(h1), ransac_threshold=ransac_threshold, seed=seed, model=model
     )
 
 
@@ -203,9 +177,7 @@ def flow(H: ArrayLike, shape: Sequence[int]) -> np.ndarray:
     """
     if not isinstance(shape, Sequence) or len(shape) not in (2, 3):
         raise InputError(f"shape: expected (X, Y) or (X, Y, Z), got {shape!r}")
-    rows = _count(shape[0], "shape", 1)
-    cols = _count(shape[1], "shape", 1)
-    return _bevflow.flow(_float64(H, "H", "a (3, 3) homography"), rows, cols)
+    return _bevflow.flow(_float64(H, "H", "a (3, 3) homography"), shape[0], shape[1])
 
 
 def warp(vol: ArrayLike, H: ArrayLike) -> np.ndarray:
@@ -219,30 +191,25 @@ def warp(vol: ArrayLike, H: ArrayLike) -> np.ndarray:
         vol: uint8 labels ``(..., X, Y, Z)``; every frame is warped by the same ``H``.
         H: float64 ``(3, 3)`` invertible homography.
     """
-    return _bevflow.warp(
-        _uint8(vol, "vol", "labels (..., X, Y, Z)"), _float64(H, "H", "a (3, 3) homography")
-    )
+    return _bevflow.warp(_array(vol), _float64(H, "H", "a (3, 3) homography"))
 
 
 def _ego_homographies(
-    ego_motion: ArrayLike, steps: int, grid_shape: tuple[int, int], voxel_size: float
+    ego_motion: ArrayLike, history_shape: tuple[int, ...], voxel_size: float
 ) -> np.ndarray:
-    """``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies from homographies or 4x4 motions."""
+    """The engine's ``(steps, 3, 3)`` or ``(B, steps, 3, 3)`` homographies: 4x4 relative ego
+    motions are turned into grid homographies, anything else passes as given (the engine
+    checks the shape, the steps, the batch axis and the values)."""
     form = "(steps, 3, 3) homographies or (steps, 4, 4) ego motions, optionally with a batch axis"
     motions = _float64(ego_motion, "ego_motion", form)
-    if motions.ndim not in (3, 4) or motions.shape[-2:] not in ((3, 3), (4, 4)):
-        raise InputError(f"ego_motion: expected {form}, got shape {motions.shape}")
-    if motions.shape[-3] != steps:
-        raise InputError(
-            f"ego_motion: expected one motion per step ({steps}), got {motions.shape[-3]}"
-        )
+    if motions.ndim not in (3, 4) or motions.shape[-2:] != (4, 4) or len(history_shape) < 3:
+        return motions
     if not np.all(np.isfinite(motions)):
         raise InputError("ego_motion: expected finite values, found NaN or inf")
-    if motions.shape[-1] == 3:
-        return motions
+    grid = history_shape[-3:-1]
     flat = motions.reshape(-1, 4, 4)
-    converted = [homography_from_motion(rel, grid_shape, voxel_size) for rel in flat]
-    return np.stack(converted).reshape((*motions.shape[:-2], 3, 3))
+    converted = [homography_from_motion(rel, grid, voxel_size) for rel in flat]
+    return np.array(converted, np.float64).reshape((*motions.shape[:-2], 3, 3))
 
 
 def forecast(
@@ -290,33 +257,18 @@ def forecast(
     Returns:
         uint8 ``(steps, X, Y, Z)``, or ``(B, steps, X, Y, Z)`` for a batch.
     """
-    labels = _uint8(history, "history", "labels (T, X, Y, Z) or (B, T, X, Y, Z)")
-    steps = _count(steps, "steps", 1)
+    labels = _array(history)
     homographies = None
     if ego_motion is not None:
-        if labels.ndim not in (4, 5):
-            raise InputError(
-                f"history: expected (T, X, Y, Z) or (B, T, X, Y, Z), got shape {labels.shape}"
-            )
-        grid = (labels.shape[-3], labels.shape[-2])
-        homographies = _ego_homographies(
-            ego_motion, steps, grid, _positive(voxel_size, "voxel_size")
-        )
-        if homographies.ndim == 4 and (
-            labels.ndim != 5 or homographies.shape[0] != labels.shape[0]
-        ):
-            batch = labels.shape[0] if labels.ndim == 5 else "no batch"
-            raise InputError(
-                f"ego_motion: a batch axis must match history's B ({batch}), "
-                f"got {homographies.shape[0]}"
-            )
+        voxel_size = _positive(voxel_size, "voxel_size")
+        homographies = _ego_homographies(ego_motion, labels.shape, voxel_size)
     return _bevflow.forecast(
         labels,
         steps=steps,
-        motion=_name(motion, "motion"),
+        motion=motion,
         ego_motion=homographies,
-        ransac_threshold=_positive(ransac_threshold, "ransac_threshold"),
-        seed=_count(seed, "seed", 0),
-        threads=None if threads is None else _count(threads, "threads", 1),
-        model=_name(model, "model"),
+        ransac_threshold=ransac_threshold,
+        seed=seed,
+        threads=threads,
+        model=model,
     )

@@ -1,7 +1,12 @@
 """FSF-Net configuration: one dataclass per part, composed here, with named presets.
 
 ``FSFNetConfig.preset("paper")`` is the paper's configuration, ``"tiny"`` trains on a CPU
-in minutes. Each part's dataclass lives next to the code that uses it.
+in minutes. Each model part's dataclass lives next to the code that uses it; the data and
+training parts live here. Sizes that follow from others are not fields: the grid's Z, the
+history and future lengths come from ``data``, the predictor's codebook from the tokenizer's,
+the planning head's input width from the fusion's (see ``FSFNet``). Every dataclass checks
+its values when it is made, so a config that exists is a valid one; change one with
+``dataclasses.replace`` in code or ``override(["part.field=value"])`` from a command line.
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from fsfnet.models.fusion import FusionConfig
 from fsfnet.models.planning import PlanningConfig
 from fsfnet.models.predictor import PredictorConfig
 from fsfnet.models.tokenizer import TokenizerConfig
-from fsfnet.train.config import TrainConfig
 
 PRESETS = ("paper", "tiny")
+STAGES = ("tokenizer", "predictor", "fusion")  # the training stages, in order
+MAX_COUNT = 10**9  # epochs or steps beyond any run (larger ones overflow the schedule)
+SCHEDULES = ("cosine", "constant")
 
 
 @dataclass
@@ -27,6 +34,14 @@ class DataConfig:
     history: int = 4  # input frames (paper: 4; OccWorld protocol: 5)
     future: int = 4  # forecast frames (paper: 4; OccWorld protocol: 6)
     grid: tuple[int, int, int] = (200, 200, 16)
+
+    def __post_init__(self) -> None:
+        if self.history < 2 or self.future < 1:
+            raise InputError(
+                f"data.history must be >= 2 and data.future >= 1, got {self.history}, {self.future}"
+            )
+        if len(self.grid) != 3 or min(self.grid) < 1:
+            raise InputError(f"data.grid must be three sizes >= 1 (X, Y, Z), got {self.grid!r}")
 
     @classmethod
     def paper(cls) -> DataConfig:
@@ -38,6 +53,121 @@ class DataConfig:
 
 
 @dataclass
+class StageSchedule:
+    """How long and how fast one training stage runs."""
+
+    # The stage stops after its epochs, or earlier after its steps (optimizer steps; 0 = no
+    # step limit).
+    epochs: int = 200
+    steps: int = 0
+    lr: float = 1e-3  # peak learning rate of AdamW (OccWorld: 1e-3)
+    # The stage's fast parameters learn at this multiple of ``lr``: the predictor's copy
+    # bonus (one logit per future frame, starting at predictor.copy_prior, several nats; at
+    # 1x it moves ~0.3 nat in 150 steps and the predictor stays a copy of its input), the
+    # fusion's gate, class-weight and skip-scale tables (a gate logit must travel several
+    # units to switch sources, which Adam's ~lr-sized steps take thousands of steps to do).
+    # The tokenizer has none.
+    fast_lr_scale: float = 1.0
+    # Also validate every N optimizer steps inside an epoch, updating best.pt only (0: off):
+    # the demo's time-limited fusion is shorter than an epoch.
+    val_steps: int = 0
+
+    def check(self, stage: str) -> None:
+        where = f"train.{stage}"
+        for name in ("epochs", "steps"):
+            value = getattr(self, name)
+            if not 0 <= value <= MAX_COUNT:
+                raise InputError(f"{where}.{name} must be in [0, {MAX_COUNT}], got {value!r}")
+        if not self.lr > 0:
+            raise InputError(f"{where}.lr must be > 0, got {self.lr!r}")
+        for name in ("fast_lr_scale", "val_steps"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{where}.{name} must be >= 0, got {getattr(self, name)!r}")
+
+
+@dataclass
+class TrainConfig:
+    """The three stages' schedules and what they share.
+
+    The paper keeps "the learning rate and optimizer ... of previous work" (OccWorld): AdamW,
+    lr 1e-3, weight decay 0.01, a warm-up then cosine decay, gradient clipping, batch size 1.
+    """
+
+    # OccWorld trains its VQ-VAE and its world model for 200 epochs each; the fusion starts
+    # from two good coarse forecasts.
+    tokenizer: StageSchedule = field(default_factory=StageSchedule)
+    predictor: StageSchedule = field(default_factory=StageSchedule)
+    fusion: StageSchedule = field(default_factory=lambda: StageSchedule(epochs=24))
+    batch_size: int = 1  # per process; the paper trains with batch size 1
+    weight_decay: float = 0.01
+    warmup_steps: int = 1000  # linear warm-up to the peak (at most a tenth of a stage's steps)
+    schedule: str = "cosine"  # "cosine" (to min_lr_ratio * lr at the last step) or "constant"
+    min_lr_ratio: float = 1e-3
+    grad_clip: float = 1.0  # max global gradient norm; 0 disables clipping
+    amp: bool = True  # mixed precision (bfloat16, or float16 + loss scaling), CUDA only
+    workers: int = 2  # DataLoader worker processes per training process
+    # The planning head trains in the fusion stage on its L2 loss (m^2) times this weight.
+    planning_weight: float = 1.0
+    # True: the planning loss does not reach the fusion network through the shared features,
+    # so the trajectory cannot trade occupancy quality for itself (the head still reads them).
+    planning_detach: bool = True
+    val_every: int = 1  # validate (and keep a checkpoint) every N epochs
+    # epoch-NNN.pt files kept per stage, the newest (0: every one); best.pt and last.pt stay.
+    # A paper-preset checkpoint is tens of MB and a stage has up to 200 epochs.
+    keep_epochs: int = 5
+    val_batches: int = 0  # validation batches per run; 0 = the whole split
+    log_every: int = 10  # optimizer steps between lines of the metrics log
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for stage in STAGES:
+            self.stage(stage).check(stage)
+        for name in ("batch_size", "val_every", "log_every"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in (
+            "warmup_steps",
+            "keep_epochs",
+            "workers",
+            "val_batches",
+            "grad_clip",
+            "weight_decay",
+            "planning_weight",
+        ):
+            if getattr(self, name) < 0:
+                raise InputError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.seed < 2**63:
+            raise InputError(f"train.seed must be in [0, 2**63), got {self.seed!r}")
+        if self.schedule not in SCHEDULES:
+            raise InputError(f"train.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+
+    def stage(self, name: str) -> StageSchedule:
+        """The schedule of stage ``name`` (one of :data:`STAGES`)."""
+        if name not in STAGES:
+            raise InputError(f"stage must be one of {STAGES}, got {name!r}")
+        schedule: StageSchedule = getattr(self, name)
+        return schedule
+
+    @classmethod
+    def paper(cls) -> TrainConfig:
+        return cls()
+
+    @classmethod
+    def tiny(cls) -> TrainConfig:
+        # small models on few samples tolerate (and need) a larger step
+        return cls(
+            tokenizer=StageSchedule(epochs=8, lr=2e-3),
+            predictor=StageSchedule(epochs=8, lr=2e-3, fast_lr_scale=30.0),
+            fusion=StageSchedule(epochs=4, lr=3e-3, fast_lr_scale=10.0),
+            batch_size=2,
+            warmup_steps=20,
+            workers=0,  # loading a small grid is cheaper than a worker process on 2 cores
+            val_batches=8,
+            log_every=5,
+        )
+
+
+@dataclass
 class FSFNetConfig:
     data: DataConfig = field(default_factory=DataConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
@@ -45,6 +175,12 @@ class FSFNetConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        if self.data.future > min(self.fusion.horizons, self.planning.horizons):
+            raise InputError("data.future must not exceed fusion.horizons and planning.horizons")
+        if self.data.history > self.planning.max_history:
+            raise InputError("data.history must not exceed planning.max_history")
 
     @classmethod
     def preset(cls, name: str) -> FSFNetConfig:
@@ -57,7 +193,9 @@ class FSFNetConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FSFNetConfig:
-        return _from_dict(cls, data, "config")
+        """The config of :meth:`to_dict` (also of a checkpoint written before the derived
+        sizes left the parts and the stage schedules became one dataclass each)."""
+        return _from_dict(cls, _upgrade(data), "config")
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -71,24 +209,76 @@ class FSFNetConfig:
         return cls.from_dict(data)
 
     def override(self, assignments: list[str]) -> FSFNetConfig:
-        """Apply ``part.field=value`` assignments (value parsed as JSON when it can be)."""
+        """Apply ``part.field=value`` assignments, the value parsed as JSON when it can be
+        (``train.fusion.lr=5e-4``; ``train.fusion_lr=5e-4`` is read the same)."""
         data = self.to_dict()
         for item in assignments:
             key, sep, raw = item.partition("=")
-            part, dot, name = key.partition(".")
-            if not sep or not dot or part not in data or name not in data[part]:
+            path = _OLD_TRAIN_KEYS.get(key, key).split(".")
+            if key in _DERIVED:
+                raise InputError(f"{key} is not a field: it follows {_DERIVED[key]}")
+            node: Any = data
+            for name in path[:-1]:
+                node = node.get(name) if isinstance(node, dict) else None
+            if not sep or len(path) < 2 or not isinstance(node, dict) or path[-1] not in node:
                 raise InputError(
                     f"override must be part.field=value with a known field, got {item!r}"
                 )
+            if isinstance(node[path[-1]], dict):
+                raise InputError(f"{key} is a group of fields: set one of {sorted(node[path[-1]])}")
             try:
                 value = json.loads(raw)
             except json.JSONDecodeError:
                 value = raw
-            data[part][name] = value
+            node[path[-1]] = value
         return self.from_dict(data)
 
 
-_PART_TYPES: dict[str, type] = {
+# Sizes older configs stored in the parts; each now follows the named source.
+_DERIVED: dict[str, str] = {
+    "tokenizer.height": "data.grid (its Z)",
+    "fusion.heights": "data.grid (its Z)",
+    "predictor.history": "data.history",
+    "predictor.future": "data.future",
+    "predictor.num_codes": "tokenizer.num_codes",
+    "predictor.code_dim": "tokenizer.code_dim",
+    "planning.feature_dim": "fusion.channels[0]",
+}
+# The flat per-stage training fields of older configs -> their place now.
+_OLD_TRAIN_KEYS: dict[str, str] = {
+    f"train.{stage}_{old}": f"train.{stage}.{new}"
+    for stage in STAGES
+    for old, new in (("epochs", "epochs"), ("steps", "steps"), ("lr", "lr"))
+} | {
+    "train.fusion_val_steps": "train.fusion.val_steps",
+    "train.fusion_table_lr_scale": "train.fusion.fast_lr_scale",
+    "train.predictor_copy_lr_scale": "train.predictor.fast_lr_scale",
+}
+
+
+def _upgrade(data: Any) -> Any:
+    """An older config dict in today's layout (a copy; anything else is left as it is)."""
+    if not isinstance(data, dict):
+        return data
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for key in _DERIVED:
+        part, name = key.split(".")
+        if isinstance(data.get(part), dict):
+            data[part].pop(name, None)
+    train = data.get("train")
+    if isinstance(train, dict):
+        for old, new in _OLD_TRAIN_KEYS.items():
+            name = old.split(".")[1]
+            if name in train:
+                stage, field_name = new.split(".")[1:]
+                value = train.pop(name)
+                schedule = train.setdefault(stage, {})
+                if isinstance(schedule, dict):
+                    train[stage] = {**schedule, field_name: value}
+    return data
+
+
+_PART_TYPES: dict[str, Any] = {
     "data": DataConfig,
     "tokenizer": TokenizerConfig,
     "predictor": PredictorConfig,
@@ -98,7 +288,7 @@ _PART_TYPES: dict[str, type] = {
 }
 
 
-def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
+def _from_dict(cls: type, data: Any, where: str) -> Any:
     if not isinstance(data, dict):
         raise InputError(f"{where} must be a mapping, got {type(data).__name__}")
     known = {f.name: f for f in dataclasses.fields(cls)}
@@ -107,11 +297,11 @@ def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
         raise InputError(f"unknown keys in {where}: {sorted(unknown)}")
     values: dict[str, Any] = {}
     for name, value in data.items():
-        part = _PART_TYPES.get(name) if cls is FSFNetConfig else None
-        if part is not None:
-            values[name] = _from_dict(part, value, f"{where}.{name}")
+        default = _default_of(known[name])
+        if dataclasses.is_dataclass(default):
+            values[name] = _from_dict(type(default), value, f"{where}.{name}")
         else:
-            values[name] = _checked(value, _default_of(known[name]), f"{where}.{name}")
+            values[name] = _checked(value, default, f"{where}.{name}")
     return cls(**values)
 
 

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 METHODS = ("copy", "bevflow", "bevflow-instances", "vq-mamba", "fsfnet")
 # The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
-ABLATIONS: dict[str, dict[str, object]] = {
+ABLATIONS: dict[str, dict[str, Any]] = {
     "no-vq": {"vq_input": False},  # the U-Net on BEV flow alone
     "fsfnet-instances": {"bev_motion": "instances"},  # FSF-Net on the per-object BEV flow
 }
@@ -159,23 +159,28 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_earlier_run(out: Path, overwrite: bool) -> None:
-    """Refuse to replace an earlier demo's model or results unless ``overwrite``; with it,
-    clear the pictures (the stage folders are emptied by the training, results rewritten)."""
+    """Refuse to replace an earlier demo's model or results unless ``overwrite`` (the guard of
+    ``fsfnet train``, over the demo's stage folders); with it, clear the pictures (the stage
+    folders are emptied by the training, the results rewritten)."""
     from fsfnet.errors import InputError
-    from fsfnet.train.config import STAGES
-    from fsfnet.train.stages import stage_files
+    from fsfnet.train.stages import StageRun, check_stage_folders
 
-    folders = [out / "train" / s for s in STAGES]
-    folders += [out / "train" / name / "fusion" for name in ABLATIONS]
-    earlier = [p for p in (out / "results.json",) if p.is_file()]
-    earlier += [p for folder in folders for p in stage_files(folder)]
-    if not earlier:
-        return
-    if not overwrite:
+    runs = [StageRun(out / "data", out / "train", overwrite=overwrite)]
+    runs += [
+        StageRun(out / "data", out / "train" / name, ("fusion",), overwrite=overwrite)
+        for name in ABLATIONS
+    ]
+    results = out / "results.json"
+    try:
+        for run in runs:
+            check_stage_folders(run)
+        if results.is_file() and not overwrite:
+            raise InputError(f"{results} exists")
+    except InputError as err:
         raise InputError(
-            f"{out} holds an earlier demo's model and results ({earlier[0]}): --overwrite "
-            "replaces them (its synthetic data is reused when it matches), or pick another --out"
-        )
+            f"{out} holds an earlier demo's model and results ({err}): --overwrite replaces "
+            "them (its synthetic data is reused when it matches), or pick another --out"
+        ) from err
     pictures = out / "pictures"
     if pictures.is_dir():
         for picture in pictures.glob("*.png"):
@@ -187,15 +192,25 @@ def _elapsed(started: float) -> float:
 
 
 def _config(args: argparse.Namespace) -> FSFNetConfig:
-    from fsfnet.config import FSFNetConfig
+    import dataclasses
 
-    overrides = [f"data.grid={list(args.grid)}"]
+    from fsfnet.config import DataConfig, FSFNetConfig
+
+    tiny = FSFNetConfig.preset("tiny")
+    train = tiny.train
     # the budget decides when each stage stops; the epochs only bound it from above
-    overrides += [f"train.{stage}_epochs=1000" for stage in STAGE_SHARES]
     # validation while training is a progress check and picks the kept checkpoint (every 20
     # steps: the time-limited fusion is shorter than an epoch); the evaluation comes after
-    overrides += ["train.val_batches=3", "train.fusion_val_steps=20", f"train.seed={args.seed}"]
-    return FSFNetConfig.preset("tiny").override(overrides + list(args.overrides))
+    train = dataclasses.replace(
+        train,
+        tokenizer=dataclasses.replace(train.tokenizer, epochs=1000),
+        predictor=dataclasses.replace(train.predictor, epochs=1000),
+        fusion=dataclasses.replace(train.fusion, epochs=1000, val_steps=20),
+        val_batches=3,
+        seed=args.seed,
+    )
+    data = DataConfig(tiny.data.history, tiny.data.future, tuple(args.grid))
+    return dataclasses.replace(tiny, data=data, train=train).override(list(args.overrides))
 
 
 def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespace) -> Path:
@@ -260,7 +275,7 @@ def _train_variant(
     device: str,
     seconds: float,
     overwrite: bool,
-    fusion_changes: dict[str, object],
+    fusion_changes: dict[str, Any],
 ) -> Path:
     """The fusion stage again, from the main run's predictor checkpoint (in ``out.parent``),
     with ``fusion_changes`` to its config; into ``out/fusion``. Returns its best checkpoint."""

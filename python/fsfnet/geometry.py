@@ -121,7 +121,7 @@ def pixel_to_metric(grid_shape: Sequence[int], voxel_size: float = VOXEL_SIZE) -
 def homography_from_motion(
     rel: np.ndarray, grid_shape: Sequence[int], voxel_size: float = VOXEL_SIZE
 ) -> np.ndarray:
-    """Grid homography (DESIGN.md convention) of a relative ego motion ``rel`` (4, 4).
+    """Grid homography (docs/contracts.md convention) of a relative ego motion ``rel`` (4, 4).
 
     ``rel`` maps static points from the ego frame of frame t-1 to that of frame t; the result
     maps a pixel of frame t-1 to where that ground point appears in frame t. Only the planar

@@ -30,6 +30,15 @@ NUM_SEMANTIC = 17
 MOVABLE_CLASSES: tuple[int, ...] = (2, 3, 4, 5, 6, 7, 9, 10)
 OBSTACLE_CLASSES: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 15, 16)
 
+# Share of each semantic class 0..16 among the occupied voxels of real Occ3D-nuScenes
+# (percent), and the share of free voxels (docs/contracts.md, "Class shares").
+OCC3D_OCCUPIED_PERCENT: tuple[float, ...] = (
+    *(0.17, 0.35, 0.03, 0.4, 3.1, 0.13, 0.03, 0.4, 0.08, 0.4, 1.1),  # objects
+    *(32.0, 0.8, 9.4, 11.2, 19.3, 21.2),  # surfaces, manmade, vegetation
+)
+OCC3D_OCCUPIED_FRACTION = 0.225
+OCC3D_FREE_FRACTION = 0.775
+
 # Grid: voxel 0.4 m, x and y in [-40, 40) m, z in [-1, 5.4) m.
 GRID_SHAPE: tuple[int, int, int] = (200, 200, 16)
 VOXEL_SIZE = 0.4

@@ -8,7 +8,6 @@ the labels, True = counted) drop voxels from a loss.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from fsfnet.errors import InputError
@@ -77,28 +76,6 @@ def lovasz_softmax(
     if from_logits:
         flat_probs = flat_probs.float().softmax(1)
     return lovasz_softmax_flat(flat_probs, flat_labels, classes)
-
-
-def cross_entropy(
-    logits: Tensor,
-    labels: Tensor,
-    weight: Tensor | None = None,
-    ignore: int | None = None,
-    mask: Tensor | None = None,
-) -> Tensor:
-    """Mean cross-entropy of ``logits (b, k, ...)`` against ``labels (b, ...)``.
-
-    ``weight (k,)`` weighs the classes; ``ignore`` and ``mask`` drop voxels. Returns 0 (with a
-    gradient path) when nothing is left.
-    """
-    if mask is None:
-        return F.cross_entropy(
-            logits, labels, weight=weight, ignore_index=-100 if ignore is None else ignore
-        )
-    flat_logits, flat_labels = _flatten(logits, labels, ignore, mask)
-    if flat_labels.numel() == 0:
-        return logits.sum() * 0.0
-    return F.cross_entropy(flat_logits, flat_labels, weight=weight)
 
 
 def _flatten(

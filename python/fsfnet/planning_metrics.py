@@ -217,7 +217,7 @@ def _reference_collisions(traj: np.ndarray, obstacles: np.ndarray, voxel_size: f
     ix = np.clip(index[..., 0], 0, grid[0] - 1)
     iy = np.clip(index[..., 1], 0, grid[1] - 1)
     b, f = np.meshgrid(np.arange(traj.shape[0]), np.arange(traj.shape[1]), indexing="ij")
-    return obstacles[b[..., None], f[..., None], ix, iy].any(axis=-1)
+    return np.asarray(obstacles[b[..., None], f[..., None], ix, iy].any(axis=-1))
 
 
 def constant_velocity(history_traj: np.ndarray, steps: int) -> np.ndarray:

@@ -258,7 +258,7 @@ def draw_voxels(
 ) -> Path:
     """3D voxel views, one panel per named frame ``(X, Y, Z)``, centre-cropped to ``crop``
     cells; heights are exaggerated ``height_scale`` times so thin ground layers read."""
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped]
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     volumes = {n: _checked_frames(v, f"volumes[{n!r}]", 3) for n, v in volumes.items()}
     count = len(volumes)

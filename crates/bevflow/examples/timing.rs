@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use bevflow::estimate::{estimate_homography, EstimateParams};
-use bevflow::forecast::{forecast, ForecastParams};
+use bevflow::forecast::{forecast, ForecastParams, HistoryShape};
 use bevflow::heightmap::height_map_unchecked;
 use bevflow::matching::correspondences;
 use bevflow::{warp, Grid, Homography};
@@ -64,7 +64,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     time("warp", 50, || warp(b, grid, &Homography::identity()))?;
     let p = ForecastParams::default();
     time("forecast", 20, || {
-        forecast(&data[..frames * v], 1, frames, grid, &p, None)
+        forecast(
+            &data[..frames * v],
+            HistoryShape::single(frames, grid),
+            &p,
+            None,
+        )
     })?;
     Ok(())
 }

@@ -5,7 +5,7 @@ use crate::dlt::Point;
 use crate::error::{InputError, Result};
 use crate::homography::{apply, Homography};
 use crate::matching::{Correspondence, MapPair, TrackParams};
-use crate::ransac::{find_homography, RansacParams};
+use crate::ransac::{fit_checked, RansacParams};
 
 /// Options of [`estimate_homography`].
 #[derive(Debug, Clone, Copy)]
@@ -40,6 +40,45 @@ impl Default for EstimateParams {
     }
 }
 
+impl EstimateParams {
+    /// These options with the model named `model`: `"homography"` or `"rigid"`.
+    pub fn with_model(self, model: &str) -> Result<Self> {
+        let rigid = match model {
+            "homography" => false,
+            "rigid" => true,
+            other => {
+                return Err(InputError::new(
+                    "model",
+                    format!("expected \"homography\" or \"rigid\", got {other:?}"),
+                ))
+            }
+        };
+        Ok(Self { rigid, ..self })
+    }
+
+    /// Fails unless the options of the RANSAC fit are usable (see [`RansacParams::check`]).
+    pub fn check(&self) -> Result<()> {
+        self.ransac.check()
+    }
+}
+
+/// `(rows, cols)` of the height maps `h0` and `h1` of the shapes given: both `(X, Y)`, alike.
+pub fn map_size(h0: &[usize], h1: &[usize]) -> Result<(usize, usize)> {
+    let [rows, cols] = *h0 else {
+        return Err(InputError::new(
+            "h0",
+            format!("expected a uint8 height map of shape (X, Y), got shape {h0:?}"),
+        ));
+    };
+    if h1 != h0 {
+        return Err(InputError::new(
+            "h1",
+            format!("expected the shape of h0 {h0:?}, got {h1:?}"),
+        ));
+    }
+    Ok((rows, cols))
+}
+
 /// Homography from height map `h0` to `h1` (`rows x cols`) and its inlier ratio.
 pub fn estimate_homography(
     h0: &[u8],
@@ -48,7 +87,7 @@ pub fn estimate_homography(
     cols: usize,
     params: &EstimateParams,
 ) -> Result<(Homography, f64)> {
-    if rows == 0 || cols == 0 || h0.len() != rows * cols {
+    if rows == 0 || cols == 0 || Some(h0.len()) != rows.checked_mul(cols) {
         return Err(InputError::new(
             "h0",
             format!("expected a non-empty ({rows}, {cols}) height map"),
@@ -60,6 +99,18 @@ pub fn estimate_homography(
             format!("expected the shape of h0, ({rows}, {cols})"),
         ));
     }
+    params.check()?;
+    Ok(estimate_checked(h0, h1, rows, cols, params))
+}
+
+/// [`estimate_homography`] of maps and options already checked.
+pub(crate) fn estimate_checked(
+    h0: &[u8],
+    h1: &[u8],
+    rows: usize,
+    cols: usize,
+    params: &EstimateParams,
+) -> (Homography, f64) {
     let pair = MapPair::new(h0, h1, rows, cols, &params.track);
     let none = (Homography::identity(), 0.0);
     // the strongest corners first; all of them when those are not enough
@@ -67,16 +118,14 @@ pub fn estimate_homography(
         first_pass: usize::MAX,
         ..params.track
     };
-    let first = match fit(&pair.correspondences(&params.track, None), params)? {
-        Some(found) => Some(found),
-        None => fit(&pair.correspondences(&all, None), params)?,
-    };
+    let first = fit(&pair.correspondences(&params.track, None), params)
+        .or_else(|| fit(&pair.correspondences(&all, None), params));
     let Some((mut h, mut ratio)) = first else {
-        return Ok(none);
+        return none;
     };
     let direct = !params.rigid && params.direct.iterations > 0;
     if params.guided_pass && !direct {
-        if let Some(better) = fit(&pair.correspondences(&params.track, Some(&h)), params)? {
+        if let Some(better) = fit(&pair.correspondences(&params.track, Some(&h)), params) {
             (h, ratio) = better;
         }
     }
@@ -84,25 +133,23 @@ pub fn estimate_homography(
         h = pair.refine_direct(&h, &params.direct);
     }
     if !plausible(&h, rows, cols) {
-        return Ok(none);
+        return none;
     }
-    Ok((h, ratio))
+    (h, ratio)
 }
 
 /// RANSAC on the correspondences (then the rigid fit on the inliers when asked); `None`
-/// when too few inliers.
-fn fit(matches: &[Correspondence], params: &EstimateParams) -> Result<Option<(Homography, f64)>> {
+/// when too few inliers. The tracks are finite, one `dst` per `src`.
+fn fit(matches: &[Correspondence], params: &EstimateParams) -> Option<(Homography, f64)> {
     if matches.len() < params.min_inliers.max(4) {
-        return Ok(None);
+        return None;
     }
     let src: Vec<Point> = matches.iter().map(|m| m.src).collect();
     let dst: Vec<Point> = matches.iter().map(|m| m.dst).collect();
-    let Some(found) = find_homography(&src, &dst, &params.ransac)? else {
-        return Ok(None);
-    };
+    let found = fit_checked(&src, &dst, &params.ransac)?;
     let count = found.count();
     if count < params.min_inliers {
-        return Ok(None);
+        return None;
     }
     let h = if params.rigid {
         let pick = |points: &[Point]| -> Vec<Point> {
@@ -117,7 +164,7 @@ fn fit(matches: &[Correspondence], params: &EstimateParams) -> Result<Option<(Ho
     } else {
         found.h
     };
-    Ok(Some((h, count as f64 / matches.len() as f64)))
+    Some((h, count as f64 / matches.len() as f64))
 }
 
 /// Least-squares rotation + translation from `src` to `dst` (2-D Procrustes).
@@ -258,6 +305,40 @@ mod tests {
             estimate_homography(&flat, &flat, 64, 64, &EstimateParams::default()).unwrap();
         assert_eq!(h, Homography::identity());
         assert_eq!(ratio, 0.0);
+    }
+
+    #[test]
+    fn bad_maps_and_options_are_named_even_without_structure() {
+        let flat = vec![1u8; 64];
+        let p = EstimateParams::default();
+        let e = |r, c, a: &[u8], b: &[u8], p: &EstimateParams| {
+            estimate_homography(a, b, r, c, p).unwrap_err().argument
+        };
+        assert_eq!(e(8, 9, &flat, &flat, &p), "h0");
+        assert_eq!(e(8, 8, &flat, &flat[..63], &p), "h1");
+        let mut zero = p;
+        zero.ransac.threshold = 0.0;
+        // flat maps fit nothing: the threshold is checked before any fit
+        assert_eq!(e(8, 8, &flat, &flat, &zero), "ransac_threshold");
+    }
+
+    #[test]
+    fn models_by_name_and_map_shapes() {
+        let p = EstimateParams::default();
+        assert!(p.with_model("rigid").unwrap().rigid);
+        assert!(!p.with_model("homography").unwrap().rigid);
+        let e = p.with_model("affine").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "model: expected \"homography\" or \"rigid\", got \"affine\""
+        );
+        assert_eq!(map_size(&[4, 5], &[4, 5]).unwrap(), (4, 5));
+        assert_eq!(map_size(&[4, 5, 1], &[4, 5, 1]).unwrap_err().argument, "h0");
+        let e = map_size(&[8, 8], &[4, 8]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "h1: expected the shape of h0 [8, 8], got [4, 8]"
+        );
     }
 
     #[test]

@@ -26,7 +26,26 @@ impl Grid {
                 format!("expected at most 255 height levels (Z), got {z}"),
             ));
         }
+        if x.checked_mul(y).and_then(|n| n.checked_mul(z)).is_none() {
+            return Err(InputError::new(
+                argument,
+                format!("expected at most usize::MAX voxels, got ({x}, {y}, {z})"),
+            ));
+        }
         Ok(Self { x, y, z })
+    }
+
+    /// The grid of label volumes of shape `(..., X, Y, Z)`: their last three axes.
+    pub fn of_volumes(argument: &'static str, shape: &[usize]) -> Result<Self> {
+        let [.., x, y, z] = *shape else {
+            return Err(InputError::new(
+                argument,
+                format!(
+                    "expected a uint8 label array of shape (..., X, Y, Z), got shape {shape:?}"
+                ),
+            ));
+        };
+        Self::new(argument, x, y, z)
     }
 
     /// Number of voxels of one frame.
@@ -80,6 +99,22 @@ mod tests {
         assert!(Grid::new("vol", 0, 4, 4).is_err());
         assert!(Grid::new("vol", 4, 4, 256).is_err());
         assert!(Grid::new("vol", 4, 4, 255).is_ok());
+        assert!(Grid::new("vol", usize::MAX, 2, 1).is_err());
+    }
+
+    #[test]
+    fn volumes_take_the_last_three_axes() {
+        let grid = Grid::of_volumes("vol", &[2, 3, 5, 7, 4]).unwrap();
+        assert_eq!(grid, Grid::new("vol", 5, 7, 4).unwrap());
+        let e = Grid::of_volumes("vol", &[8, 4]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "vol: expected a uint8 label array of shape (..., X, Y, Z), got shape [8, 4]"
+        );
+        assert_eq!(
+            Grid::of_volumes("vol", &[2, 0, 3]).unwrap_err().argument,
+            "vol"
+        );
     }
 
     #[test]

@@ -20,6 +20,17 @@ pub fn check_finite(argument: &'static str, h: &Homography) -> Result<()> {
     }
 }
 
+/// The homography of a row-major float64 array of shape `(3, 3)`.
+pub fn from_array(argument: &'static str, shape: &[usize], data: &[f64]) -> Result<Homography> {
+    if shape != [3, 3] || data.len() != 9 {
+        return Err(InputError::new(
+            argument,
+            format!("expected a (3, 3) float64 homography, got shape {shape:?}"),
+        ));
+    }
+    Ok(Homography::from_row_slice(data))
+}
+
 /// `h` scaled so that `h[2, 2] == 1`, or an error when that is impossible.
 pub fn normalized(argument: &'static str, h: &Homography) -> Result<Homography> {
     check_finite(argument, h)?;
@@ -82,6 +93,19 @@ pub fn mean_grid_error(a: &Homography, b: &Homography, rows: usize, cols: usize)
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn arrays_of_three_by_three_only() {
+        let data: Vec<f64> = (0..9).map(f64::from).collect();
+        let h = from_array("H", &[3, 3], &data).unwrap();
+        assert_eq!(h[(1, 2)], 5.0);
+        let e = from_array("H", &[2, 2], &data[..4]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "H: expected a (3, 3) float64 homography, got shape [2, 2]"
+        );
+        assert!(from_array("H", &[9], &data).is_err());
+    }
 
     #[test]
     fn inverse_of_a_shift() {

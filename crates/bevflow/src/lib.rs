@@ -4,6 +4,14 @@
 //! Volumes are `u8` labels laid out `(N, X, Y, Z)` (columns contiguous along `z`), label 17
 //! is free. A homography maps a pixel `(u, v, 1)` of one frame to the next, `u` being the
 //! axis-1 index and `v` the axis-0 index, as OpenCV does for an image whose rows are axis 0.
+//!
+//! Every public entry point checks its arguments, once, and fails with an [`InputError`]
+//! naming the argument as the Python API calls it; the steps it runs take them as checked.
+//! Arrays that come with a shape (from numpy) are read by [`Grid::of_volumes`],
+//! [`HistoryShape::of`], [`EgoMotion::from_array`], [`homography::from_array`],
+//! [`ransac::points`], [`estimate::map_size`] and [`scan::ScanShape::of_inputs`], which check
+//! the shape; the Python binding (feature `python`) only borrows the arrays, calls these and
+//! the engine without the GIL, and turns the errors into Python exceptions.
 
 pub mod components;
 pub mod direct;
@@ -22,6 +30,7 @@ pub mod ransac;
 pub mod refine;
 pub mod scan;
 pub mod simd;
+pub mod threads;
 pub mod vmath;
 pub mod warp;
 
@@ -30,7 +39,7 @@ mod python;
 
 pub use error::{InputError, Result};
 pub use estimate::{estimate_homography, EstimateParams};
-pub use forecast::{forecast, ForecastParams, Motion};
+pub use forecast::{forecast, EgoMotion, Forecast, ForecastParams, HistoryShape, Motion};
 pub use grid::Grid;
 pub use heightmap::height_maps;
 pub use homography::Homography;

@@ -22,6 +22,32 @@ pub struct RansacParams {
     pub refine_iters: usize,
 }
 
+impl RansacParams {
+    /// Fails unless the threshold is finite and positive, the confidence in (0, 1) and at
+    /// least one sample may be drawn.
+    pub fn check(&self) -> Result<()> {
+        if !(self.threshold.is_finite() && self.threshold > 0.0) {
+            return Err(InputError::new(
+                "ransac_threshold",
+                format!("expected a finite number > 0, got {}", self.threshold),
+            ));
+        }
+        if !(self.confidence > 0.0 && self.confidence < 1.0) {
+            return Err(InputError::new(
+                "confidence",
+                format!("expected a number in (0, 1), got {}", self.confidence),
+            ));
+        }
+        if self.max_iters == 0 {
+            return Err(InputError::new(
+                "max_iters",
+                "expected an integer >= 1, got 0",
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Default for RansacParams {
     fn default() -> Self {
         Self {
@@ -89,6 +115,17 @@ pub fn update_iterations(
     }
 }
 
+/// The points of a row-major float64 array of shape `(N, 2)`.
+pub fn points(argument: &'static str, shape: &[usize], data: &[f64]) -> Result<Vec<Point>> {
+    match *shape {
+        [n, 2] if data.len() == 2 * n => Ok(data.chunks_exact(2).map(|p| [p[0], p[1]]).collect()),
+        _ => Err(InputError::new(
+            argument,
+            format!("expected an (N, 2) float64 array of points, got shape {shape:?}"),
+        )),
+    }
+}
+
 /// Checks the correspondences: same length, at least 4, finite.
 pub fn check_points(src: &[Point], dst: &[Point]) -> Result<()> {
     if src.len() != dst.len() {
@@ -118,28 +155,6 @@ pub fn check_points(src: &[Point], dst: &[Point]) -> Result<()> {
     Ok(())
 }
 
-fn check_params(params: &RansacParams) -> Result<()> {
-    if !(params.threshold.is_finite() && params.threshold > 0.0) {
-        return Err(InputError::new(
-            "ransac_threshold",
-            format!("expected a finite number > 0, got {}", params.threshold),
-        ));
-    }
-    if !(params.confidence > 0.0 && params.confidence < 1.0) {
-        return Err(InputError::new(
-            "confidence",
-            format!("expected a number in (0, 1), got {}", params.confidence),
-        ));
-    }
-    if params.max_iters == 0 {
-        return Err(InputError::new(
-            "max_iters",
-            "expected at least 1 iteration, got 0",
-        ));
-    }
-    Ok(())
-}
-
 /// Inlier mask of `h`: squared reprojection error at most `threshold^2`.
 pub fn inlier_mask(h: &Homography, src: &[Point], dst: &[Point], threshold: f64) -> Vec<bool> {
     let limit = threshold * threshold;
@@ -156,7 +171,13 @@ pub fn inlier_mask(h: &Homography, src: &[Point], dst: &[Point], threshold: f64)
 /// Robust homography from `src` to `dst`; `Ok(None)` when no sample gives a model.
 pub fn find_homography(src: &[Point], dst: &[Point], params: &RansacParams) -> Result<Option<Fit>> {
     check_points(src, dst)?;
-    check_params(params)?;
+    params.check()?;
+    Ok(fit_checked(src, dst, params))
+}
+
+/// [`find_homography`] of correspondences and options already checked (the caller made the
+/// points: as many of each, at least 4, finite).
+pub(crate) fn fit_checked(src: &[Point], dst: &[Point], params: &RansacParams) -> Option<Fit> {
     let n = src.len();
     let mut rng = SplitMix64(params.seed);
     let mut best: Option<(Homography, usize)> = None;
@@ -177,11 +198,9 @@ pub fn find_homography(src: &[Point], dst: &[Point], params: &RansacParams) -> R
             iterations = update_iterations(params.confidence, outliers, 4, iterations);
         }
     }
-    let Some((sample_model, count)) = best else {
-        return Ok(None);
-    };
+    let (sample_model, count) = best?;
     if count < 4 {
-        return Ok(None);
+        return None;
     }
     let mask = inlier_mask(&sample_model, src, dst, params.threshold);
     let (ins, outs): (Vec<Point>, Vec<Point>) = src
@@ -196,7 +215,7 @@ pub fn find_homography(src: &[Point], dst: &[Point], params: &RansacParams) -> R
         h = refine(&h, &ins, &outs, params.refine_iters);
     }
     let inliers = inlier_mask(&h, src, dst, params.threshold);
-    Ok(Some(Fit { h, inliers }))
+    Some(Fit { h, inliers })
 }
 
 /// Model of one random non-degenerate 4-point sample (a few tries), or `None`.
@@ -318,5 +337,44 @@ mod tests {
                 .argument,
             "dst_pts"
         );
+        let bad = |params: RansacParams| find_homography(&q, &q, &params).unwrap_err().argument;
+        let p = RansacParams::default();
+        assert_eq!(
+            bad(RansacParams {
+                threshold: 0.0,
+                ..p
+            }),
+            "ransac_threshold"
+        );
+        assert_eq!(
+            bad(RansacParams {
+                threshold: f64::NAN,
+                ..p
+            }),
+            "ransac_threshold"
+        );
+        assert_eq!(
+            bad(RansacParams {
+                confidence: 1.0,
+                ..p
+            }),
+            "confidence"
+        );
+        assert_eq!(bad(RansacParams { max_iters: 0, ..p }), "max_iters");
+    }
+
+    #[test]
+    fn points_of_an_n_by_2_array() {
+        let data = [1.0, 2.0, 3.0, 4.0];
+        assert_eq!(
+            points("src_pts", &[2, 2], &data).unwrap(),
+            vec![[1.0, 2.0], [3.0, 4.0]]
+        );
+        let e = points("src_pts", &[4], &data).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "src_pts: expected an (N, 2) float64 array of points, got shape [4]"
+        );
+        assert!(points("dst_pts", &[1, 4], &data).is_err());
     }
 }

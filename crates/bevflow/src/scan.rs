@@ -103,6 +103,22 @@ impl ScanShape {
         Ok(shape)
     }
 
+    /// The sizes read off the shapes of the inputs `u`, `delta`, `A`, `B`, `C` and, where
+    /// given, `D`, `z`, `delta_bias`, each shape checked against them.
+    pub fn of_inputs(required: [&[usize]; 5], optional: [Option<&[usize]>; 3]) -> Result<Self> {
+        let [u, _, a, b, _] = required;
+        let shape = Self::of(u, a, b)?;
+        for (name, dims) in ["u", "delta", "A", "B", "C"].into_iter().zip(required) {
+            shape.check_dims(name, dims)?;
+        }
+        for (name, dims) in ["D", "z", "delta_bias"].into_iter().zip(optional) {
+            if let Some(dims) = dims {
+                shape.check_dims(name, dims)?;
+            }
+        }
+        Ok(shape)
+    }
+
     /// Checks that the array `name` has the shape this scan needs.
     pub fn check_dims(&self, name: &'static str, found: &[usize]) -> Result<()> {
         let expected = self.dims(name);
@@ -1127,5 +1143,23 @@ mod tests {
         assert_eq!(e.argument, "grad_y");
         let e = ScanShape::of(&[1, 2], &[2, 2], &[1, 3, 1, 2]).unwrap_err();
         assert_eq!(e.argument, "u");
+    }
+
+    #[test]
+    fn every_input_shape_is_checked() {
+        // (B, L, D) = (2, 5, 3), N = 4, G = 1
+        let (u, a, bc, d) = (&[2, 5, 3][..], &[3, 4][..], &[2, 5, 1, 4][..], &[3][..]);
+        let shape = ScanShape::of_inputs([u, u, a, bc, bc], [Some(d), Some(u), None]).unwrap();
+        assert_eq!((shape.batch, shape.len, shape.dim), (2, 5, 3));
+        assert_eq!((shape.state, shape.groups), (4, 1));
+        let e = ScanShape::of_inputs([u, u, &[2, 4], bc, bc], [None; 3]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "A: expected (D, N) = [3, 4], got shape [2, 4]"
+        );
+        let e = ScanShape::of_inputs([u, &[2, 5], a, bc, bc], [None; 3]).unwrap_err();
+        assert_eq!(e.argument, "delta");
+        let e = ScanShape::of_inputs([u, u, a, bc, bc], [None, Some(&[1, 5, 3]), None]);
+        assert_eq!(e.unwrap_err().argument, "z");
     }
 }

@@ -130,6 +130,12 @@ pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
 /// it: it is no motion of the plane (it would give NaN or a collapse everywhere).
 pub fn flow(h: &Homography, rows: usize, cols: usize) -> Result<Vec<f32>> {
     inverse_unscaled("H", h)?;
+    if rows == 0 || cols == 0 {
+        return Err(crate::InputError::new(
+            "shape",
+            format!("expected a non-empty (X, Y) grid, got ({rows}, {cols})"),
+        ));
+    }
     let len = rows.checked_mul(cols).and_then(|n| n.checked_mul(2));
     let mut out = crate::error::filled_vec("shape", len, 0f32)?;
     for (i, cell) in out.chunks_exact_mut(2).enumerate() {
@@ -193,6 +199,7 @@ mod tests {
         let f = flow(&h, 3, 4).unwrap();
         assert_eq!(f.len(), 24);
         assert!(f.chunks(2).all(|c| c == [2.0, -1.0]));
+        assert_eq!(flow(&h, 0, 4).unwrap_err().argument, "shape");
     }
 
     #[test]

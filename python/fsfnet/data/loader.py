@@ -4,19 +4,27 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from fsfnet.errors import InputError
 
 
-class WindowDataset(Dataset):
+class Windows(Protocol):
+    """Anything indexable that holds sample dicts, e.g. :class:`OccWindows` or a list."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> dict[str, Any]: ...
+
+
+class WindowDataset(Dataset[dict[str, Any]]):
     """A torch ``Dataset`` over any sequence of sample dicts (e.g. :class:`OccWindows`)."""
 
-    def __init__(self, windows: Sequence[dict[str, Any]]) -> None:
+    def __init__(self, windows: Windows) -> None:
         self.windows = windows
 
     def __len__(self) -> int:
@@ -58,7 +66,7 @@ def default_workers() -> int:
 
 
 def make_loader(
-    dataset: Sequence[dict[str, Any]] | Dataset,
+    dataset: Windows | Dataset[dict[str, Any]],
     batch_size: int = 1,
     shuffle: bool = False,
     workers: int | None = None,
@@ -67,18 +75,22 @@ def make_loader(
     drop_last: bool = False,
     seed: int | None = None,
     prefetch: int = 4,
-) -> DataLoader:
+    sampler: Sampler[int] | None = None,
+) -> DataLoader[dict[str, Any]]:
     """A DataLoader that keeps a training loop fed on a few cores.
 
     ``workers`` processes (default :func:`default_workers`) read and decompress the frames,
     stay alive between epochs and keep ``prefetch`` batches each in flight; memory is pinned
-    only when ``device`` is CUDA. ``seed`` makes the shuffle order reproducible.
+    only when ``device`` is CUDA. ``seed`` makes the shuffle order reproducible; a
+    ``sampler`` (e.g. the distributed one) decides the order instead of ``shuffle``.
     """
     if batch_size < 1:
         raise InputError(f"batch_size must be >= 1, got {batch_size}")
     workers = default_workers() if workers is None else int(workers)
     if workers < 0:
         raise InputError(f"workers must be >= 0, got {workers}")
+    if sampler is not None and shuffle:
+        raise InputError("give either shuffle=True or a sampler, not both")
     if not isinstance(dataset, Dataset):
         dataset = WindowDataset(dataset)
     pin = device is not None and torch.device(device).type == "cuda"
@@ -87,6 +99,7 @@ def make_loader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle,
+        sampler=sampler,
         num_workers=workers,
         collate_fn=collate,
         pin_memory=pin,

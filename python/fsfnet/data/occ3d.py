@@ -1,6 +1,6 @@
 """Occ3D-nuScenes reader: scenes from OccWorld's info pickles, frames from ``labels.npz``.
 
-Layout (DESIGN.md "Occ3D-nuScenes on disk")::
+Layout (docs/contracts.md "Occ3D-nuScenes on disk")::
 
     ROOT/gts/{scene}/{token}/labels.npz          semantics, mask_lidar, mask_camera
     ROOT/nuscenes_infos_{split}_temporal_v3_scene.pkl   (or one level up, or named)
@@ -27,7 +27,7 @@ from fsfnet.errors import DataError, FsfnetError, InputError
 from fsfnet.geometry import pose_matrix, relative_motions, trajectory_in_frame
 from fsfnet.labels import FREE, GRID_SHAPE
 
-# (history, future) of the two evaluation protocols (DESIGN.md "Data conventions").
+# (history, future) of the two evaluation protocols (docs/contracts.md "Evaluation protocols").
 PROTOCOLS: dict[str, tuple[int, int]] = {"paper": (4, 4), "occworld": (5, 6)}
 NPZ_KEYS = ("semantics", "mask_lidar", "mask_camera")
 REQUIRED_FRAME_KEYS = ("token", "ego2global_translation", "ego2global_rotation")
@@ -98,9 +98,10 @@ def _check_frame_order(frames: list | tuple, info_file: Path, scene: str) -> Non
     if repeated:
         raise DataError(f"{info_file}: scene {scene!r} lists frame {repeated[0]!r} more than once")
     stamps = [f.get("timestamp") for f in frames if isinstance(f, dict)]
-    if len(stamps) != len(frames) or any(not isinstance(t, int | float) for t in stamps):
+    times = [t for t in stamps if isinstance(t, int | float)]
+    if len(times) != len(frames):
         return  # no timestamps (optional in the layout): the list order is the time order
-    for t, (before, after) in enumerate(itertools.pairwise(stamps)):
+    for t, (before, after) in enumerate(itertools.pairwise(times)):
         if not after > before:
             raise DataError(
                 f"{info_file}: scene {scene!r} is not in time order: frame {t + 1} has "

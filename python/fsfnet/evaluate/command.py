@@ -80,30 +80,15 @@ def checkpoint_data_config(path: str) -> dict[str, Any]:
 
     Reads only the checkpoint dict (the model is built once, by :func:`build_methods`).
     """
-    import torch
+    from fsfnet.config import FSFNetConfig
+    from fsfnet.models import checkpoint as checkpoint_file
 
-    if Path(path).is_dir():
-        raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file")
-    if not Path(path).is_file():
-        raise CheckpointError(f"checkpoint file {path} does not exist")
+    payload = checkpoint_file.read(path)
     try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch's own message advises unsafe loading: not repeated
-        raise CheckpointError(
-            f"cannot read checkpoint {path}: not a torch checkpoint ({type(err).__name__})"
-        ) from err
-    try:
-        data = checkpoint["config"]["data"]
-        return {
-            "history": int(data["history"]),
-            "future": int(data["future"]),
-            "grid": tuple(int(g) for g in data["grid"]),
-        }
-    except Exception as err:  # torch raises several types; a foreign dict a KeyError...
-        raise CheckpointError(
-            f"cannot read the data config (history, future, grid) of checkpoint {path}: "
-            f"{type(err).__name__}: {err}"
-        ) from err
+        data = FSFNetConfig.from_dict(payload["config"]).data
+    except InputError as err:
+        raise CheckpointError(f"checkpoint {path} holds an invalid config: {err}") from err
+    return {"history": data.history, "future": data.future, "grid": data.grid}
 
 
 def data_settings(args: argparse.Namespace) -> tuple[int, int, tuple[int, int, int]]:
@@ -115,7 +100,8 @@ def data_settings(args: argparse.Namespace) -> tuple[int, int, tuple[int, int, i
     history, future, grid = (
         defaults[k] if getattr(args, k) is None else getattr(args, k) for k in defaults
     )
-    return int(history), int(future), tuple(int(g) for g in grid)  # type: ignore[return-value]
+    x, y, z = (int(g) for g in grid)
+    return int(history), int(future), (x, y, z)
 
 
 def open_data(args: argparse.Namespace) -> Any:

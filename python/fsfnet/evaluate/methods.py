@@ -1,18 +1,22 @@
 """Forecasting methods behind one interface, so the runner can score them side by side.
 
-A method takes a batch (the dict of docs/internals.md "A sample", stacked along a batch
-axis, as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by
-name: ``copy``, ``bevflow``, ``bevflow-cv`` and the learned ones from a checkpoint.
+A method takes a batch (the sample dict of docs/contracts.md, stacked along a batch axis,
+as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by name:
+``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances`` and the learned ones from a
+checkpoint (:class:`ModelMethod`, over ``FSFNet.forecast``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from fsfnet.errors import InputError
+
+if TYPE_CHECKING:
+    from fsfnet.models.fsfnet import FSFNet
 
 BASELINES: tuple[str, ...] = ("copy", "bevflow", "bevflow-cv", "bevflow-instances")
 DISPLAY_NAMES: dict[str, str] = {
@@ -63,6 +67,13 @@ def history_of(batch: dict[str, Any]) -> np.ndarray:
     return history
 
 
+def future_ego_motion(batch: dict[str, Any], history: int) -> np.ndarray:
+    """The batch's known future ego motion ``rel_motion[:, H-1:]``, float64 (B, F, 4, 4)."""
+    if "rel_motion" not in batch:
+        raise InputError("ego_motion=True needs batch['rel_motion'] (B, H + F - 1, 4, 4)")
+    return np.asarray(batch["rel_motion"], dtype=np.float64)[:, history - 1 :]
+
+
 class CopyLast:
     """Copy-Paste: the last history frame repeated for every future frame (no trajectory)."""
 
@@ -95,12 +106,37 @@ class BEVFlow:
         if self.motion is not None:
             kwargs["motion"] = self.motion
         if self.ego_motion:
-            if "rel_motion" not in batch:
-                raise InputError("ego_motion=True needs batch['rel_motion'] (B, H + F - 1, 4, 4)")
-            h = history.shape[1]
-            kwargs["ego_motion"] = np.asarray(batch["rel_motion"], dtype=np.float64)[:, h - 1 :]
-        labels = bevflow.forecast(history, steps=steps, **kwargs)  # type: ignore[attr-defined]
+            kwargs["ego_motion"] = future_ego_motion(batch, history.shape[1])
+        labels = bevflow.forecast(history, steps=steps, **kwargs)
         return Prediction(labels=np.asarray(labels, dtype=np.uint8))
+
+
+class ModelMethod:
+    """Variant ``name`` of an FSF-Net model (``FSFNet.forecast``'s ``variant``).
+
+    ``ego_motion=True`` hands the batch's known future ego motion to the BEV flow; ``fsfnet``
+    also plans, from the batch's ``history_traj`` when it has one.
+    """
+
+    def __init__(self, model: FSFNet, name: str, ego_motion: bool = False) -> None:
+        model.check_variant(name)  # an unknown or untrained variant fails before the data
+        self.model = model
+        self.name = name
+        self.ego_motion = ego_motion
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        history = history_of(batch)
+        motion = future_ego_motion(batch, history.shape[1]) if self.ego_motion else None
+        past = None
+        if self.name == "fsfnet" and "history_traj" in batch:
+            past = np.asarray(batch["history_traj"], dtype=np.float32)
+        forecast = self.model.forecast(
+            history, motion, return_traj=past is not None, history_traj=past, variant=self.name
+        )
+        if past is None:
+            return Prediction(labels=forecast)
+        labels, traj = forecast
+        return Prediction(labels=labels, traj=traj)
 
 
 @dataclass
@@ -147,8 +183,7 @@ def build_method(
             f"method {name!r} is learned and needs a checkpoint; the baselines are {BASELINES}"
         )
 
-    model = FSFNet.load(checkpoint, device)
-    return model.method(name, ego_motion=ego_motion)
+    return ModelMethod(FSFNet.load(checkpoint, device), name, ego_motion=ego_motion)
 
 
 def display_name(name: str) -> str:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm  # type: ignore[import-untyped]
+from tqdm import tqdm
 
 from fsfnet.errors import InputError
 from fsfnet.evaluate.methods import Method
@@ -45,7 +45,7 @@ class Example:
 
 @dataclass
 class Results:
-    """Scores of every method on one split, in the schema of DESIGN.md "Results files"."""
+    """Scores of every method on one split, in the schema of docs/contracts.md "Results files"."""
 
     protocol: str
     history: int

@@ -4,9 +4,8 @@
 the Quality Fusion and the planning head (state-dict prefixes ``vq.tokenizer.``,
 ``vq.predictor.``, ``fusion.``, ``planning.``); the BEV flow is the Rust engine
 :func:`fsfnet.bevflow.forecast` and has no weights.
-:meth:`FSFNet.forecast` runs the three on numpy or torch input; :meth:`FSFNet.method` gives
-the evaluator the model and its ablations behind one interface; checkpoints follow
-docs/internals.md "Checkpoints".
+:meth:`FSFNet.forecast` runs the three, or one of the ablations below, on numpy or torch
+input; checkpoints are the files of :mod:`fsfnet.models.checkpoint`.
 
 Variants (paper Table 7):
 
@@ -24,26 +23,24 @@ Only ``fsfnet`` predicts a trajectory: the planning head reads the fused feature
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from fsfnet import bevflow
-from fsfnet.config import FSFNetConfig
+from fsfnet.arrays import host
+from fsfnet.config import STAGES, FSFNetConfig
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.labels import FREE, NUM_LABELS
+from fsfnet.models import checkpoint as checkpoint_file
 from fsfnet.models.fusion import QualityFusion
 from fsfnet.models.planning import PlanningHead
 from fsfnet.models.predictor import Predictor, VQMamba
 from fsfnet.models.tokenizer import Tokenizer
-from fsfnet.train.config import STAGES  # a stage's checkpoint holds it and those before trained
 
-CHECKPOINT_FORMAT = "fsfnet-checkpoint"
-CHECKPOINT_VERSION = 1
 VARIANTS: tuple[str, ...] = ("fsfnet", "vq-mamba", "bevflow", "no-fusion")
 # The last stage each variant needs trained.
 VARIANT_NEEDS: dict[str, str] = {
@@ -58,11 +55,13 @@ class FSFNet(nn.Module):
 
     def __init__(self, cfg: FSFNetConfig) -> None:
         super().__init__()
-        _check_config(cfg)
         self.cfg = cfg
-        self.vq = VQMamba(cfg.tokenizer, cfg.predictor)
-        self.fusion = QualityFusion(cfg.fusion)
-        self.planning = PlanningHead(cfg.planning)
+        history, future, (_, _, height) = cfg.data.history, cfg.data.future, cfg.data.grid
+        self.vq = VQMamba(
+            cfg.tokenizer, cfg.predictor, height=height, history=history, future=future
+        )
+        self.fusion = QualityFusion(cfg.fusion, heights=height)
+        self.planning = PlanningHead(cfg.planning, feature_dim=cfg.fusion.channels[0])
         # the stages whose weights were trained, when the model came from a stage checkpoint
         # (None: unknown, e.g. a model built in code or saved without a stage)
         self.trained_stages: tuple[str, ...] | None = None
@@ -86,30 +85,40 @@ class FSFNet(nn.Module):
 
     def vq_forecast(self, history: Tensor) -> Tensor:
         """VQ-Mamba: history labels (B, H, X, Y, Z) -> class probabilities (B, F, 18, X, Y, Z)."""
-        probs = self.vq.forecast_probs(history.long())
-        if probs.shape[1] != self.cfg.data.future:
-            raise InputError(
-                f"VQ-Mamba forecasts {probs.shape[1]} frames but data.future is "
-                f"{self.cfg.data.future}: make the predictor's config agree"
-            )
-        return probs
+        return self.vq.forecast_probs(history.long())
 
     def vq_forecast_with_quality(self, history: Tensor) -> tuple[Tensor, Tensor | None]:
-        """What the fusion reads from VQ-Mamba: :meth:`vq_forecast` (or, for the no-vq
-        ablation, :meth:`constant_vq_forecast`) and, with ``fusion.quality_inputs``, the trust
-        maps ``(B, F, 2, X, Y)`` of ``VQMamba.forecast_with_quality`` (the no-vq fusion gets
-        the coverage map and a reconstruction map of ones: it reads nothing learned)."""
+        """What the fusion reads from VQ-Mamba: :meth:`fusion_latents` decoded by
+        :meth:`fusion_probs`, and the trust maps."""
         history = history.long()
-        if not self.cfg.fusion.quality_inputs:
-            if not self.cfg.fusion.vq_input:
-                return self.constant_vq_forecast(history), None
-            return self.vq_forecast(history), None
-        if not self.cfg.fusion.vq_input:
+        latents, quality = self.fusion_latents(history)
+        return self.fusion_probs(latents, history), quality
+
+    @torch.no_grad()
+    def fusion_latents(self, history: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        """The fusion's VQ-Mamba input before decoding, small enough to cache per window:
+        the code vectors (B, F, h, w, c) of VQ-Mamba's forecast (None for the no-vq ablation,
+        ``fusion.vq_input=False``: VQ-Mamba is not run) and, with ``fusion.quality_inputs``,
+        the trust maps ``(B, F, 2, X, Y)`` of ``VQMamba.forecast_with_quality`` (the no-vq
+        fusion gets the coverage map and a reconstruction map of ones: it reads nothing
+        learned), else None."""
+        history = history.long()
+        cfg = self.cfg.fusion
+        if not cfg.vq_input:
+            if not cfg.quality_inputs:
+                return None, None
             covered = self.vq.coverage(history)  # (B, F, X, Y)
-            quality = torch.stack([covered, torch.ones_like(covered)], dim=2)
-            return self.constant_vq_forecast(history), quality
-        latents, quality = self.vq.forecast_with_quality(history)
-        return self.vq.probs_of(latents), quality
+            return None, torch.stack([covered, torch.ones_like(covered)], dim=2)
+        if cfg.quality_inputs:
+            return self.vq.forecast_with_quality(history)
+        return self.vq.forecast_latents(history), None
+
+    def fusion_probs(self, latents: Tensor | None, history: Tensor) -> Tensor:
+        """The class probabilities (B, F, 18, X, Y, Z) of :meth:`fusion_latents`' code vectors,
+        or for the no-vq ablation (``latents`` None) :meth:`constant_vq_forecast`."""
+        if latents is None:
+            return self.constant_vq_forecast(history)
+        return self.vq.probs_of(latents)
 
     def constant_vq_forecast(self, history: Tensor) -> Tensor:
         """What the ``no-vq`` fusion (``fusion.vq_input=False``) reads in place of VQ-Mamba's
@@ -126,7 +135,7 @@ class FSFNet(nn.Module):
         accepts for a batch) is handed to the engine unchanged.
         """
         kwargs: dict[str, Any] = {} if ego_motion is None else {"ego_motion": ego_motion}
-        motion = self.cfg.fusion.bev_motion
+        motion = cast(bevflow.Motion, self.cfg.fusion.bev_motion)  # checked by FusionConfig
         labels = bevflow.forecast(history, steps=self.cfg.data.future, motion=motion, **kwargs)
         return np.asarray(labels, dtype=np.uint8)
 
@@ -154,6 +163,7 @@ class FSFNet(nn.Module):
         with the past positions :func:`estimate_history_traj` finds in the frames.
         ``variant`` picks an ablation (see the module doc); only ``fsfnet`` plans.
         """
+        self.check_variant(variant)
         frames, single = self._history_batch(history)
         traj_in = None
         if return_traj:
@@ -180,24 +190,20 @@ class FSFNet(nn.Module):
         assert traj is not None
         return labels_out, traj[0] if single else traj
 
-    def method(self, name: str, ego_motion: bool = False) -> ModelMethod:
-        """The evaluator's interface to variant ``name`` (one of :data:`VARIANTS`).
-
-        ``ego_motion=True`` hands the batch's known future ego motion ``rel_motion[:, H-1:]``
-        to the BEV flow.
-        """
-        if name not in VARIANTS:
-            raise InputError(f"method must be one of {VARIANTS}, got {name!r}")
-        needs = VARIANT_NEEDS.get(name)
+    def check_variant(self, variant: str) -> None:
+        """Raise :class:`InputError` unless ``variant`` is one of :data:`VARIANTS` whose
+        stages this model holds trained (when it came from a stage checkpoint)."""
+        if variant not in VARIANTS:
+            raise InputError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        needs = VARIANT_NEEDS.get(variant)
         if needs is not None and self.trained_stages is not None:
             if needs not in self.trained_stages:
                 have = ", ".join(self.trained_stages) or "none"
                 raise InputError(
-                    f"method {name!r} needs the {needs} stage trained, but this checkpoint "
+                    f"method {variant!r} needs the {needs} stage trained, but this checkpoint "
                     f"holds only the stage(s) {have} trained: give the checkpoint of the "
                     f"{needs} stage (OUT/{needs}/best.pt), or train it first"
                 )
-        return ModelMethod(name=name, model=self, ego_motion=ego_motion)
 
     @torch.no_grad()
     def _run(
@@ -208,8 +214,6 @@ class FSFNet(nn.Module):
         history_traj: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Labels uint8 (B, F, X, Y, Z) and, with ``history_traj``, traj float32 (B, F, 2)."""
-        if variant not in VARIANTS:
-            raise InputError(f"variant must be one of {VARIANTS}, got {variant!r}")
         was_training = self.training
         self.eval()
         try:
@@ -219,7 +223,7 @@ class FSFNet(nn.Module):
                 return self.bev_forecast(history, ego_motion), None
             frames = torch.from_numpy(history).to(device)
             quality = None
-            if variant == "fsfnet":  # the no-vq ablation reads no VQ
+            if variant == "fsfnet":  # as the fusion was trained (the no-vq ablation reads no VQ)
                 probs, quality = self.vq_forecast_with_quality(frames)
             else:
                 probs = self.vq_forecast(frames)
@@ -270,29 +274,27 @@ class FSFNet(nn.Module):
         scheduler: dict[str, Any] | None = None,
         metrics: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """The checkpoint dict of docs/internals.md "Checkpoints" (weights on the CPU).
+        """The checkpoint dict of :mod:`fsfnet.models.checkpoint` (weights on the CPU).
 
         ``stage`` is the last stage trained (default: the one the model was loaded with, or
         "" when unknown); evaluation refuses a variant whose stage it does not hold.
         """
         if stage is None:
             stage = self.trained_stages[-1] if self.trained_stages else ""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "config": self.cfg.to_dict(),
-            "stage": stage,
-            "step": step,
-            "epoch": epoch,
-            "model": {k: v.detach().cpu() for k, v in self.state_dict().items()},
-            "optimizer": optimizer,
-            "scheduler": scheduler,
-            "metrics": metrics or {},
-        }
+        return checkpoint_file.make(
+            self,
+            self.cfg.to_dict(),
+            stage=stage,
+            step=step,
+            epoch=epoch,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            metrics=metrics,
+        )
 
     def save(self, path: str | Path, **fields: Any) -> None:
-        """Write a checkpoint to ``path``; ``fields`` as in :meth:`checkpoint` (stage, step...)."""
-        torch.save(self.checkpoint(**fields), Path(path))
+        """Write a checkpoint to ``path`` atomically; ``fields`` as in :meth:`checkpoint`."""
+        checkpoint_file.write(path, self.checkpoint(**fields))
 
     @classmethod
     def from_checkpoint(
@@ -300,22 +302,12 @@ class FSFNet(nn.Module):
     ) -> FSFNet:
         """The model of a checkpoint dict, weights loaded strictly, on ``device`` (default:
         CUDA when available, else the CPU)."""
-        if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"not an fsfnet checkpoint (no format {CHECKPOINT_FORMAT!r})")
-        if checkpoint.get("version") != CHECKPOINT_VERSION:
-            raise CheckpointError(
-                f"checkpoint version {checkpoint.get('version')!r} is not supported "
-                f"(this fsfnet reads version {CHECKPOINT_VERSION})"
-            )
+        checkpoint_file.check_layout(checkpoint)
         try:
             model = cls(FSFNetConfig.from_dict(checkpoint["config"]))
         except (KeyError, TypeError, InputError) as err:
             raise CheckpointError(f"checkpoint config is invalid: {err}") from err
-        try:
-            model.load_state_dict(checkpoint["model"], strict=True)
-        except (KeyError, RuntimeError, TypeError, AttributeError) as err:
-            raise CheckpointError(f"checkpoint weights do not match the model: {err}") from err
-        check_finite(checkpoint["model"], "checkpoint")
+        checkpoint_file.load_weights(model, checkpoint)
         stage = checkpoint.get("stage")
         if stage in STAGES:
             model.trained_stages = STAGES[: STAGES.index(stage) + 1]
@@ -324,64 +316,11 @@ class FSFNet(nn.Module):
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device | None = None) -> FSFNet:
         """Load a model saved by :meth:`save` (or by the trainer) in one call."""
-        path = Path(path)
-        if path.is_dir():
-            raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file")
-        if not path.is_file():
-            raise CheckpointError(f"checkpoint file {path} does not exist")
-        try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # torch raises several types for a file it cannot read
-            raise CheckpointError(
-                f"cannot read checkpoint {path}: not a torch checkpoint ({type(err).__name__})"
-            ) from err
+        checkpoint = checkpoint_file.read(path)
         try:
             return cls.from_checkpoint(checkpoint, device)
         except CheckpointError as err:
             raise CheckpointError(f"{path}: {err}") from err
-
-
-@dataclass
-class ModelMethod:
-    """One variant of a model behind the evaluator's ``Method`` interface."""
-
-    name: str
-    model: FSFNet
-    ego_motion: bool = False
-
-    def predict(self, batch: dict[str, Any]) -> Any:
-        """Forecast a batch (docs/internals.md "A sample", stacked) -> ``Prediction``."""
-        from fsfnet.evaluate.methods import Prediction
-
-        history, _ = self.model._history_batch(batch["history"])
-        motion = None
-        if self.ego_motion:
-            if "rel_motion" not in batch:
-                raise InputError("ego_motion=True needs batch['rel_motion'] (B, H + F - 1, 4, 4)")
-            rel = _as_numpy(batch["rel_motion"], "rel_motion").astype(np.float64)
-            motion = rel[:, history.shape[1] - 1 :]
-        past = None
-        if self.name == "fsfnet" and "history_traj" in batch:
-            past = _as_numpy(batch["history_traj"], "history_traj").astype(np.float32)
-        labels, traj = self.model._run(history, self.name, motion, past)
-        return Prediction(labels=labels, traj=traj)
-
-
-def check_finite(state: dict[str, Any], what: str) -> None:
-    """Raise :class:`CheckpointError` naming the floating-point tensors of a state dict
-    that hold NaN or inf (``what`` names the checkpoint in the message)."""
-    bad = [
-        name
-        for name, value in state.items()
-        if isinstance(value, Tensor)
-        and value.is_floating_point()
-        and not bool(torch.isfinite(value).all())
-    ]
-    if bad:
-        raise CheckpointError(
-            f"{what} holds NaN or inf weights ({', '.join(bad[:3])}"
-            f"{' ...' if len(bad) > 3 else ''}): it is damaged or came from a diverged run"
-        )
 
 
 def estimate_history_traj(history: np.ndarray) -> np.ndarray:
@@ -408,43 +347,16 @@ def estimate_history_traj(history: np.ndarray) -> np.ndarray:
     return traj
 
 
-def _check_config(cfg: FSFNetConfig) -> None:
-    grid_z = cfg.data.grid[2]
-    if cfg.tokenizer.height != grid_z:
-        raise InputError(
-            f"tokenizer.height ({cfg.tokenizer.height}) must equal the grid's Z {grid_z}"
-        )
-    if (cfg.predictor.history, cfg.predictor.future) != (cfg.data.history, cfg.data.future):
-        raise InputError(
-            f"predictor.history/future ({cfg.predictor.history}/{cfg.predictor.future}) must "
-            f"equal data.history/future ({cfg.data.history}/{cfg.data.future})"
-        )
-    if cfg.fusion.heights != grid_z:
-        raise InputError(f"fusion.heights ({cfg.fusion.heights}) must equal the grid's Z {grid_z}")
-    if cfg.planning.feature_dim != cfg.fusion.channels[0]:
-        raise InputError(
-            f"planning.feature_dim ({cfg.planning.feature_dim}) must equal "
-            f"fusion.channels[0] ({cfg.fusion.channels[0]})"
-        )
-    if cfg.data.future > min(cfg.fusion.horizons, cfg.planning.horizons):
-        raise InputError("data.future must not exceed fusion.horizons and planning.horizons")
-    if cfg.data.history > cfg.planning.max_history:
-        raise InputError("data.history must not exceed planning.max_history")
-
-
 def _as_numpy(value: Any, name: str) -> np.ndarray:
-    if isinstance(value, Tensor):
-        return value.detach().cpu().numpy()
-    if isinstance(value, np.ndarray):
-        return value
+    array = host(value)
+    if isinstance(array, np.ndarray):
+        return array
     raise InputError(f"{name} must be a numpy array or a torch tensor, got {type(value).__name__}")
 
 
 def _as_float64(value: Any, name: str) -> np.ndarray:
-    if isinstance(value, Tensor):
-        value = value.detach().cpu().numpy()
     try:
-        return np.asarray(value, dtype=np.float64)
+        return np.asarray(host(value), dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise InputError(f"{name} must be an array of numbers, got {type(value).__name__}") from err
 

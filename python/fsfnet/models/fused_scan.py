@@ -13,6 +13,8 @@ gradient. The backward recomputes the states rather than keeping them, as the CU
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -49,33 +51,64 @@ def group_major(BC: Tensor, dim: int, batch: int, length: int) -> Tensor:
     return BC.permute(0, 3, 1, 2)  # (b, g, n, l) -> (b, l, g, n)
 
 
-def _array(t: Tensor | None) -> np.ndarray | None:
-    return None if t is None else t.detach().float().contiguous().numpy()
+def _array(t: Tensor) -> np.ndarray:
+    return t.detach().float().contiguous().numpy()
+
+
+def _optional(t: Tensor | None) -> np.ndarray | None:
+    return None if t is None else _array(t)
 
 
 class _FusedScan(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus):  # type: ignore[override]
-        tensors = (u, delta, A, B, C, D, z, delta_bias)
+    def forward(
+        ctx: Any,
+        u: Tensor,
+        delta: Tensor,
+        A: Tensor,
+        B: Tensor,
+        C: Tensor,
+        D: Tensor | None,
+        z: Tensor | None,
+        delta_bias: Tensor | None,
+        delta_softplus: bool,
+    ) -> tuple[Tensor, Tensor]:
         y, last = _bevflow.selective_scan_forward(
-            *map(_array, tensors), delta_softplus, torch.get_num_threads()
+            _array(u),
+            _array(delta),
+            _array(A),
+            _array(B),
+            _array(C),
+            D=_optional(D),
+            z=_optional(z),
+            delta_bias=_optional(delta_bias),
+            delta_softplus=delta_softplus,
+            threads=torch.get_num_threads(),
         )
-        ctx.save_for_backward(*tensors)
+        ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias)
         ctx.delta_softplus = delta_softplus
         ctx.set_materialize_grads(False)
         return torch.from_numpy(y), torch.from_numpy(last)
 
     @staticmethod
-    def backward(ctx, grad_y, grad_last):  # type: ignore[override]
+    def backward(ctx: Any, grad_y: Tensor | None, grad_last: Tensor | None) -> tuple[Any, ...]:
         u, delta, A, B, C, D, z, delta_bias = ctx.saved_tensors
         if grad_y is None:
             grad_y = torch.zeros_like(u)
         required, optional = _bevflow.selective_scan_backward(
-            *map(_array, (u, delta, A, B, C, grad_y, D, z, delta_bias)),
+            _array(u),
+            _array(delta),
+            _array(A),
+            _array(B),
+            _array(C),
+            _array(grad_y),
+            D=_optional(D),
+            z=_optional(z),
+            delta_bias=_optional(delta_bias),
             delta_softplus=ctx.delta_softplus,
-            grad_last=_array(grad_last),
+            grad_last=_optional(grad_last),
             threads=torch.get_num_threads(),
         )
-        grads = [torch.from_numpy(g) for g in required]
+        grads: list[Tensor | None] = [torch.from_numpy(g) for g in required]
         grads += [None if g is None else torch.from_numpy(g) for g in optional]
         return (*grads, None)

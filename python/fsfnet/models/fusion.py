@@ -44,13 +44,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsfnet.errors import InputError
-from fsfnet.labels import NUM_LABELS
+from fsfnet.labels import GRID_SHAPE, NUM_LABELS
 from fsfnet.losses import lovasz_softmax
 
 
 @dataclass
 class FusionConfig:
-    heights: int = 16  # Z of the grid; heights are folded into the U-Net's channels
     voxel_dim: int = 8  # per-voxel embedding width before folding (OccWorld folds 16 x 8)
     # U-Net widths per level; level 0 is full resolution, then four stride-2 downsamplings
     channels: tuple[int, ...] = (32, 64, 128, 256, 256)
@@ -79,6 +78,8 @@ class FusionConfig:
     bev_motion: str = "last-pair"
 
     def __post_init__(self) -> None:
+        if len(self.channels) != 5:
+            raise InputError(f"fusion.channels must hold 5 widths, got {self.channels!r}")
         if self.bev_motion not in BEV_MOTIONS:
             raise InputError(
                 f"fusion.bev_motion must be one of {BEV_MOTIONS}, got {self.bev_motion!r}"
@@ -179,12 +180,11 @@ class UNet2D(nn.Module):
 class QualityFusion(nn.Module):
     """Quality Fusion of a BEV-flow forecast and a VQ-Mamba forecast (see the module doc)."""
 
-    def __init__(self, cfg: FusionConfig) -> None:
+    def __init__(self, cfg: FusionConfig, heights: int = GRID_SHAPE[2]) -> None:
         super().__init__()
-        if len(cfg.channels) != 5:
-            raise InputError(f"fusion.channels must hold 5 widths, got {cfg.channels!r}")
         self.cfg = cfg
-        c, z, d = NUM_LABELS, cfg.heights, cfg.voxel_dim
+        self.heights = heights  # Z of the grid; heights are folded into the U-Net's channels
+        c, z, d = NUM_LABELS, heights, cfg.voxel_dim
         # Gate logit of class k at a voxel with labels (BEV b, VQ v): pair[b, v, k]
         # + confidence[k] . (p_vq(v), p_vq(b)) + height[k, z] + horizon[f, k] (all start at 0).
         self.gate_pair = nn.Parameter(torch.zeros(c, c, c))
@@ -207,25 +207,13 @@ class QualityFusion(nn.Module):
         self.unet = UNet2D(z * d + quality, cfg.channels)
         self.head = nn.Conv2d(cfg.channels[0], z * c, 1)
         nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)  # type: ignore[arg-type]
+        assert self.head.bias is not None
+        nn.init.zeros_(self.head.bias)
 
     @property
     def feature_dim(self) -> int:
         """Channels of :attr:`FusionOutput.features`."""
         return self.cfg.channels[0]
-
-    def gate(
-        self, bev: Tensor, vq: Tensor, probs: Tensor, horizon: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """Gate ``w`` in [0, 1] at the BEV label and at the VQ label, (N, X, Y, Z) each.
-
-        ``bev``, ``vq``: labels (N, X, Y, Z); ``probs``: VQ probabilities (N, C, X, Y, Z);
-        ``horizon``: future-frame index (N,). Only these two classes of ``w`` enter Eq. 8.
-        """
-        probs_last = probs.movedim(1, -1)
-        p_vq = probs_last.gather(-1, vq[..., None])[..., 0]
-        p_bev = probs_last.gather(-1, bev[..., None])[..., 0]
-        return self._gate(self._voxel_rows(bev, vq, horizon), p_vq, p_bev)
 
     def _voxel_rows(self, bev: Tensor, vq: Tensor, horizon: Tensor) -> Tensor:
         """Every parameter a voxel reads that depends only on its (horizon, height, BEV label,
@@ -393,8 +381,8 @@ class QualityFusion(nn.Module):
             )
         if bev.dtype.is_floating_point or bev.dtype == torch.bool:
             raise InputError(f"bev_labels must be an integer tensor, got {bev.dtype}")
-        if z != self.cfg.heights:
-            raise InputError(f"the grid must have fusion.heights = {self.cfg.heights}, got Z={z}")
+        if z != self.heights:
+            raise InputError(f"the grid must have Z = the fusion's heights {self.heights}, got {z}")
         if f > self.cfg.horizons:
             raise InputError(f"at most fusion.horizons = {self.cfg.horizons} frames, got {f}")
         if target is not None and tuple(target.shape) != (b, f, x, y, z):

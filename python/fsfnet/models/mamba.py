@@ -8,6 +8,7 @@ Dimension letters: ``b`` batch, ``l`` sequence, ``c`` model width, ``e`` inner w
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -115,10 +116,10 @@ def causal_depthwise_conv1d(u: Tensor, weight: Tensor, bias: Tensor | None) -> T
 class ResidualMamba(nn.Module):
     """Pre-norm residual Mamba: ``x + Mamba(LayerNorm(x))`` on ``(b, l, c)``."""
 
-    def __init__(self, d_model: int, **mamba_kwargs: object) -> None:
+    def __init__(self, d_model: int, **mamba_kwargs: Any) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(d_model)
-        self.mamba = Mamba(d_model, **mamba_kwargs)  # type: ignore[arg-type]
+        self.mamba = Mamba(d_model, **mamba_kwargs)
 
     def forward(self, x: Tensor) -> Tensor:
         return x + self.mamba(self.norm(x))
@@ -153,7 +154,7 @@ class Mamba2D(nn.Module):
     """
 
     def __init__(
-        self, d_model: int, orders: tuple[str, ...] = SCAN_ORDERS, **mamba_kwargs: object
+        self, d_model: int, orders: tuple[str, ...] = SCAN_ORDERS, **mamba_kwargs: Any
     ) -> None:
         super().__init__()
         for order in orders:
@@ -163,7 +164,7 @@ class Mamba2D(nn.Module):
             raise InputError("orders must name at least one scan order")
         self.orders = tuple(orders)
         self.norm = nn.LayerNorm(d_model)
-        self.mamba = Mamba(d_model, **mamba_kwargs)  # type: ignore[arg-type]
+        self.mamba = Mamba(d_model, **mamba_kwargs)
 
     def forward(self, x: Tensor) -> Tensor:
         batch, _, height, width = x.shape

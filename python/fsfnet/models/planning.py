@@ -24,7 +24,6 @@ from fsfnet.errors import InputError
 
 @dataclass
 class PlanningConfig:
-    feature_dim: int = 32  # channels of the fusion features (= fusion.channels[0])
     d_model: int = 128
     heads: int = 4
     layers: int = 2  # decoder layers: self-attention over queries, cross-attention, MLP
@@ -44,6 +43,13 @@ class PlanningConfig:
     # turned the ego box across the lane (both presets: 0.5 m per frame, 1 m/s). 0: off.
     correction_speed: float = 0.0
 
+    def __post_init__(self) -> None:
+        if self.extrapolation not in EXTRAPOLATIONS:
+            raise InputError(
+                f"planning.extrapolation must be one of {tuple(EXTRAPOLATIONS)}, "
+                f"got {self.extrapolation!r}"
+            )
+
     @classmethod
     def paper(cls) -> PlanningConfig:
         return cls(extrapolation="constant-acceleration", correction_speed=0.5)
@@ -51,7 +57,6 @@ class PlanningConfig:
     @classmethod
     def tiny(cls) -> PlanningConfig:
         return cls(
-            feature_dim=16,
             d_model=64,
             heads=4,
             layers=1,
@@ -124,18 +129,15 @@ class _DecoderLayer(nn.Module):
 
 
 class PlanningHead(nn.Module):
-    """Ego trajectory ``(B, F, 2)`` from fused features and the history trajectory."""
+    """Ego trajectory ``(B, F, 2)`` from fused features (``feature_dim`` channels, the
+    fusion's ``channels[0]``) and the history trajectory."""
 
-    def __init__(self, cfg: PlanningConfig) -> None:
+    def __init__(self, cfg: PlanningConfig, feature_dim: int) -> None:
         super().__init__()
-        if cfg.extrapolation not in EXTRAPOLATIONS:
-            raise InputError(
-                f"planning.extrapolation must be one of {tuple(EXTRAPOLATIONS)}, "
-                f"got {cfg.extrapolation!r}"
-            )
         self.cfg = cfg
+        self.feature_dim = feature_dim
         d = cfg.d_model
-        self.scene_proj = nn.Linear(cfg.feature_dim, d)
+        self.scene_proj = nn.Linear(feature_dim, d)
         self.scene_pos = nn.Parameter(torch.randn(cfg.pool * cfg.pool, d) * 0.02)
         self.frame_embed = nn.Embedding(cfg.horizons, d)
         self.history_proj = nn.Linear(4, d)  # (position, displacement) per history step
@@ -196,9 +198,9 @@ class PlanningHead(nn.Module):
 
     def _check(self, features: Tensor, history: Tensor, target: Tensor | None) -> None:
         cfg = self.cfg
-        if features.ndim != 5 or features.shape[2] != cfg.feature_dim:
+        if features.ndim != 5 or features.shape[2] != self.feature_dim:
             raise InputError(
-                f"features must have shape (B, F, {cfg.feature_dim}, X, Y), "
+                f"features must have shape (B, F, {self.feature_dim}, X, Y), "
                 f"got {tuple(features.shape)}"
             )
         b, f = features.shape[:2]

@@ -30,10 +30,6 @@ DECODES = ("argmax", "expected")
 
 @dataclass
 class PredictorConfig:
-    num_codes: int = 512  # must equal the tokenizer's codebook size
-    code_dim: int = 128  # embedding width; the tokenizer's code_dim to start from its codebook
-    history: int = 4  # input frames (paper: 4)
-    future: int = 4  # predicted frames (paper: 4)
     # Widths of the U-Net scales (3 scales: 50, 25, 13 on the paper's 50 x 50 token map).
     channels: tuple[int, ...] = (128, 256, 512)
     blocks: int = 1  # Mamba2D blocks per scale on each side of the U
@@ -64,15 +60,20 @@ class PredictorConfig:
     decode: str = "argmax"
     scan_method: str = "auto"
 
+    def __post_init__(self) -> None:
+        if len(self.channels) < 1:
+            raise InputError("predictor channels must name at least one scale")
+        if self.decode not in DECODES:
+            raise InputError(f"predictor.decode must be one of {DECODES}, got {self.decode!r}")
+
     @classmethod
     def paper(cls) -> PredictorConfig:
         return cls()
 
     @classmethod
     def tiny(cls) -> PredictorConfig:
-        """Matches ``TokenizerConfig.tiny()`` (512 x 32 codes); trains on a CPU in minutes."""
+        """Trains on a CPU in minutes."""
         return cls(
-            code_dim=32,
             channels=(32, 64, 64),
             orders=("row", "col_reverse"),
             d_state=8,
@@ -83,27 +84,31 @@ class PredictorConfig:
 
 
 class Predictor(nn.Module):
-    """History codes ``(b, H, h, w)`` -> logits ``(b, F, K, h, w)`` over the future codes."""
+    """History codes ``(b, H, h, w)`` -> logits ``(b, F, K, h, w)`` over the future codes.
 
-    def __init__(self, cfg: PredictorConfig) -> None:
+    ``num_codes`` and ``code_dim`` are the tokenizer's codebook size and width (the code
+    embeddings start from its codebook), ``history`` and ``future`` the frames H and F.
+    """
+
+    def __init__(
+        self, cfg: PredictorConfig, *, num_codes: int, code_dim: int, history: int, future: int
+    ) -> None:
         super().__init__()
-        if len(cfg.channels) < 1:
-            raise InputError("predictor channels must name at least one scale")
-        if cfg.decode not in DECODES:
-            raise InputError(f"predictor.decode must be one of {DECODES}, got {cfg.decode!r}")
         self.cfg = cfg
+        self.num_codes, self.code_dim = num_codes, code_dim
+        self.history, self.future = history, future
         mamba_kwargs = {"d_state": cfg.d_state, "scan_method": cfg.scan_method}
-        self.embed = nn.Embedding(cfg.num_codes, cfg.code_dim)
+        self.embed = nn.Embedding(self.num_codes, self.code_dim)
         self.embed.weight.requires_grad_(not cfg.freeze_embeddings)
         self.temporal = (
-            ResidualMamba(cfg.code_dim, **mamba_kwargs) if cfg.temporal_mamba else nn.Identity()
+            ResidualMamba(self.code_dim, **mamba_kwargs) if cfg.temporal_mamba else nn.Identity()
         )
         ch = cfg.channels
         aligned = cfg.ego_align
-        stem_in = cfg.history * (cfg.code_dim + 1) if aligned else cfg.history * cfg.code_dim
+        stem_in = self.history * (self.code_dim + 1) if aligned else self.history * self.code_dim
         self.stem = nn.Conv2d(stem_in, ch[0], 1)
         # aligned: one future frame per pass, told which one by an embedding
-        self.horizon_embed = nn.Embedding(cfg.future, ch[0]) if aligned else None
+        self.horizon_embed = nn.Embedding(self.future, ch[0]) if aligned else None
         self.down_blocks = nn.ModuleList(
             nn.Sequential(*[Mamba2D(c, cfg.orders, **mamba_kwargs) for _ in range(cfg.blocks)])
             for c in ch
@@ -119,8 +124,8 @@ class Predictor(nn.Module):
             for c in ch[:-1]
         )
         self.head_norm = nn.GroupNorm(1, ch[0])
-        self.head = nn.Conv2d(ch[0], (1 if aligned else cfg.future) * cfg.num_codes, 1)
-        self.copy_logit = nn.Parameter(torch.full((cfg.future,), float(cfg.copy_prior)))
+        self.head = nn.Conv2d(ch[0], (1 if aligned else self.future) * self.num_codes, 1)
+        self.copy_logit = nn.Parameter(torch.full((self.future,), float(cfg.copy_prior)))
 
     def init_embeddings(self, codebook: Tensor) -> None:
         """Copy the tokenizer's codebook ``(K, code_dim)`` into the code embeddings."""
@@ -152,19 +157,19 @@ class Predictor(nn.Module):
             codes = history_codes.flatten(0, 1)  # (b f, t, h, w)
             last = history_codes[:, :, -1]  # (b, f, h, w)
         else:
-            self._check_codes(history_codes, cfg.history, "history_codes")
+            self._check_codes(history_codes, self.history, "history_codes")
             batch, steps, h, w = history_codes.shape
             codes = history_codes
-            last = history_codes[:, -1:].expand(batch, cfg.future, h, w)
+            last = history_codes[:, -1:].expand(batch, self.future, h, w)
         n = codes.shape[0]
         emb = self.embed(codes)  # (n, t, h, w, e)
         seqs = emb.permute(0, 2, 3, 1, 4).reshape(n * h * w, steps, -1)  # (n h w, t, e)
-        maps = self.temporal(seqs).reshape(n, h, w, steps * cfg.code_dim).permute(0, 3, 1, 2)
+        maps = self.temporal(seqs).reshape(n, h, w, steps * self.code_dim).permute(0, 3, 1, 2)
         if covered is not None and cfg.ego_align:
             maps = torch.cat([maps, covered.flatten(0, 1).to(maps.dtype)], 1)
         x = self.stem(maps)  # (n, c0, h, w)
         if self.horizon_embed is not None:
-            horizon = torch.arange(cfg.future, device=x.device).repeat(batch)  # (n,)
+            horizon = torch.arange(self.future, device=x.device).repeat(batch)  # (n,)
             x = x + self.horizon_embed(horizon)[:, :, None, None]
         skips = []
         for i, block in enumerate(self.down_blocks):
@@ -179,12 +184,12 @@ class Predictor(nn.Module):
         logits = self.head(F.silu(self.head_norm(x)))
         # float32 from here (autocast leaves the head in half precision): the copy bonus and
         # the loss are full precision
-        logits = logits.float().reshape(batch, cfg.future, cfg.num_codes, h, w)
+        logits = logits.float().reshape(batch, self.future, self.num_codes, h, w)
         bonus = self.copy_logit.view(1, -1, 1, 1, 1).expand(batch, -1, 1, h, w)
         logits = logits.scatter_add(2, last[:, :, None], bonus)  # + copy_logit[f] at the last code
         if future_codes is None:
             return logits, {}
-        self._check_codes(future_codes, cfg.future, "future_codes")
+        self._check_codes(future_codes, self.future, "future_codes")
         ce = F.cross_entropy(logits.transpose(1, 2), future_codes)  # classes on dim 1
         accuracy = (logits.argmax(2) == future_codes).float().mean()
         repeat = (last == future_codes).float().mean()
@@ -197,13 +202,12 @@ class Predictor(nn.Module):
         return self(history_codes, covered=covered)[0].argmax(2)
 
     def _check_aligned(self, codes: Tensor, covered: Tensor | None) -> None:
-        cfg = self.cfg
-        if codes.ndim != 5 or codes.shape[1:3] != (cfg.future, cfg.history):
+        if codes.ndim != 5 or codes.shape[1:3] != (self.future, self.history):
             raise InputError(
-                f"with ego_align, history_codes must be (b, {cfg.future}, {cfg.history}, h, w),"
+                f"with ego_align, history_codes must be (b, {self.future}, {self.history}, h, w),"
                 f" got {tuple(codes.shape)}"
             )
-        self._check_codes(codes.flatten(0, 1), cfg.history, "history_codes")
+        self._check_codes(codes.flatten(0, 1), self.history, "history_codes")
         if covered is None or covered.shape != codes.shape:
             raise InputError(
                 "with ego_align, covered must be given with the shape of history_codes, got "
@@ -215,8 +219,8 @@ class Predictor(nn.Module):
             raise InputError(
                 f"{name} must be int64 (b, {frames}, h, w), got {codes.dtype} {tuple(codes.shape)}"
             )
-        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.cfg.num_codes):
-            raise InputError(f"{name} must lie in [0, {self.cfg.num_codes})")
+        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.num_codes):
+            raise InputError(f"{name} must lie in [0, {self.num_codes})")
 
 
 class VQMamba(nn.Module):
@@ -227,19 +231,24 @@ class VQMamba(nn.Module):
     sees at test time) and the last ``F`` are the codes of the true future in context.
     """
 
-    def __init__(self, tokenizer_cfg: TokenizerConfig, predictor_cfg: PredictorConfig) -> None:
+    def __init__(
+        self,
+        tokenizer_cfg: TokenizerConfig,
+        predictor_cfg: PredictorConfig,
+        *,
+        height: int,
+        history: int,
+        future: int,
+    ) -> None:
         super().__init__()
-        if (tokenizer_cfg.num_codes, tokenizer_cfg.code_dim) != (
-            predictor_cfg.num_codes,
-            predictor_cfg.code_dim,
-        ):
-            raise InputError(
-                "predictor num_codes/code_dim must match the tokenizer's, got "
-                f"{predictor_cfg.num_codes}/{predictor_cfg.code_dim} vs "
-                f"{tokenizer_cfg.num_codes}/{tokenizer_cfg.code_dim}"
-            )
-        self.tokenizer = Tokenizer(tokenizer_cfg)
-        self.predictor = Predictor(predictor_cfg)
+        self.tokenizer = Tokenizer(tokenizer_cfg, height)
+        self.predictor = Predictor(
+            predictor_cfg,
+            num_codes=tokenizer_cfg.num_codes,
+            code_dim=tokenizer_cfg.code_dim,
+            history=history,
+            future=future,
+        )
         self.sync_embeddings()
 
     def sync_embeddings(self) -> None:
@@ -325,24 +334,13 @@ class VQMamba(nn.Module):
         """:meth:`aligned` plus the covered columns themselves, bool ``(b, F, H, x, y)``."""
         from fsfnet.models.ego_align import align_history
 
-        steps = self.predictor.cfg.future
+        steps = self.predictor.future
         labels = history.detach().to("cpu", torch.uint8).numpy()
         frames, covered = align_history(labels, steps)
         factor = self.tokenizer.cfg.downsample
         cells = torch.from_numpy(covered).to(history.device)
         share = F.avg_pool2d(cells.float().flatten(0, 2), factor).unflatten(0, covered.shape[:3])
         return torch.from_numpy(frames).to(history.device, torch.long), share, cells
-
-    def forward(self, history: Tensor, future: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """Predictor training step on frames ``(b, H, x, y, z)`` and ``(b, F, x, y, z)``
-        (int64); the tokenizer is used frozen. Returns the predictor's ``(logits, losses)``."""
-        inputs, future_codes = self.target_codes(history, future)
-        return self.predictor(future_codes=future_codes, **inputs)
-
-    @torch.no_grad()
-    def forecast_codes(self, history: Tensor) -> Tensor:
-        """Predicted future codes ``(b, F, h, w)`` of history frames ``(b, H, x, y, z)``."""
-        return self.predictor.predict(**self.history_inputs(history))
 
     @torch.no_grad()
     def forecast_latents(self, history: Tensor) -> Tensor:
@@ -363,13 +361,10 @@ class VQMamba(nn.Module):
         return self.probs_of(self.forecast_latents(history))
 
     def probs_of(self, latents: Tensor) -> Tensor:
-        """Code vectors ``(b, F, h, w, c)`` -> decoded class probabilities (float32)."""
-        return self.tokenizer.decode_latents(latents).float().softmax(2)
-
-    @torch.no_grad()
-    def forecast(self, history: Tensor) -> Tensor:
-        """Most likely future labels ``(b, F, x, y, z)`` int64."""
-        return self.tokenizer.decode_latents(self.forecast_latents(history)).argmax(2)
+        """Code vectors ``(b, F, h, w, c)`` -> decoded class probabilities (float32)
+        ``(b, F, 18, x, y, z)``, a view of channels-last memory (the fusion reads them so)."""
+        logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
+        return torch.softmax(logits, dim=-1).movedim(-1, 2)  # softmax over contiguous rows
 
 
 def expected_embedding(tokenizer: Tokenizer, logits: Tensor) -> Tensor:
@@ -390,7 +385,7 @@ def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int
     top = int(torch.randint(h - crop_h + 1, (1,)))
     left = int(torch.randint(w - crop_w + 1, (1,)))
     expected = expected_embedding(tokenizer, logits[..., top : top + crop_h, left : left + crop_w])
-    grid = (crop_h * factor, crop_w * factor, tokenizer.cfg.height)
+    grid = (crop_h * factor, crop_w * factor, tokenizer.height)
     decoded = tokenizer._decode_latents(expected, grid)  # (b, F, x, y, z, 18)
     rows = slice(top * factor, (top + crop_h) * factor)
     cols = slice(left * factor, (left + crop_w) * factor)

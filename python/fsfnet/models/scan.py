@@ -28,6 +28,7 @@ Forms of the linear recurrence ``h_t = a_t * h_{t-1} + b_t`` (``a``, ``b`` of sh
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal, overload
 
 import torch
 import torch.nn.functional as F
@@ -37,7 +38,7 @@ from fsfnet.errors import InputError
 from fsfnet.models.fused_scan import fused_scan, group_major
 
 try:  # optional fused kernel; never required
-    from mamba_ssm.ops.selective_scan_interface import (  # type: ignore[import-not-found]
+    from mamba_ssm.ops.selective_scan_interface import (
         selective_scan_fn as _mamba_ssm_scan,
     )
 except ImportError:  # pragma: no cover - depends on the environment
@@ -45,6 +46,39 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 METHODS = ("auto", "reference", "loop", "chunked", "fused", "mamba_ssm")
 CHUNK = 64  # chunk length of the parallel form: log2(64) = 6 vectorised steps per chunk
+
+
+@overload
+def selective_scan(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = ...,
+    z: Tensor | None = ...,
+    delta_bias: Tensor | None = ...,
+    delta_softplus: bool = ...,
+    return_last_state: Literal[False] = ...,
+    method: str = ...,
+) -> Tensor: ...
+
+
+@overload
+def selective_scan(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Tensor | None = ...,
+    z: Tensor | None = ...,
+    delta_bias: Tensor | None = ...,
+    delta_softplus: bool = ...,
+    *,
+    return_last_state: Literal[True],
+    method: str = ...,
+) -> tuple[Tensor, Tensor]: ...
 
 
 def selective_scan(
@@ -314,14 +348,14 @@ class _LinearScan(torch.autograd.Function):
     ``g_b[t] = g_h[t] + a[t+1] g_b[t+1]`` and ``g_a[t] = g_b[t] h[t-1]``."""
 
     @staticmethod
-    def forward(ctx, a: Tensor, b: Tensor, method: str) -> Tensor:  # type: ignore[override]
+    def forward(ctx, a: Tensor, b: Tensor, method: str) -> Tensor:
         h = _KERNELS[method](a, b).reshape(b.shape)
         ctx.save_for_backward(a, h)
         ctx.method = method
         return h
 
     @staticmethod
-    def backward(ctx, grad_h: Tensor) -> tuple[Tensor, Tensor, None]:  # type: ignore[override]
+    def backward(ctx, grad_h: Tensor) -> tuple[Tensor, Tensor, None]:
         a, h = ctx.saved_tensors
         if ctx.method == "loop":
             grad_a, grad_b = _loop_backward(a, h, grad_h)

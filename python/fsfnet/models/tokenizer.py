@@ -26,23 +26,27 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsfnet.errors import InputError
-from fsfnet.labels import NUM_LABELS
+from fsfnet.labels import (
+    GRID_SHAPE,
+    NUM_LABELS,
+    OCC3D_FREE_FRACTION,
+    OCC3D_OCCUPIED_FRACTION,
+    OCC3D_OCCUPIED_PERCENT,
+)
 from fsfnet.losses import lovasz_softmax_flat
 from fsfnet.models.mamba import ResidualMamba
 from fsfnet.models.quantizer import VectorQuantizer
 
-# Voxel share of each label in Occ3D-nuScenes (DESIGN.md: free 77.5 %, the occupied 22.5 %
-# split as listed there); the logits start at their log, so training starts at the prior.
-OCC3D_LABEL_SHARE: tuple[float, ...] = tuple(
-    [0.225 * p / 100 for p in (0.17, 0.35, 0.03, 0.4, 3.1, 0.13, 0.03, 0.4, 0.08, 0.4, 1.1)]
-    + [0.225 * p / 100 for p in (32.0, 0.8, 9.4, 11.2, 19.3, 21.2)]
-    + [0.775]
+# Voxel share of each label in Occ3D-nuScenes; the logits start at their log, so training
+# starts at the prior.
+OCC3D_LABEL_SHARE: tuple[float, ...] = (
+    *(OCC3D_OCCUPIED_FRACTION * p / 100 for p in OCC3D_OCCUPIED_PERCENT),
+    OCC3D_FREE_FRACTION,
 )
 
 
 @dataclass
 class TokenizerConfig:
-    height: int = 16  # z of the grid; folded into channels
     class_dim: int = 8  # per-voxel class embedding (OccWorld: 8 -> 16 x 8 = 128 channels)
     # Widths at full, 1/2, 1/4 resolution: len - 1 downsamplings (3 -> 4x, 200 -> 50).
     channels: tuple[int, ...] = (64, 128, 256)
@@ -84,6 +88,12 @@ class TokenizerConfig:
     train_crop: int | None = None
     scan_method: str = "auto"  # selective-scan form; "auto" picks by device
 
+    def __post_init__(self) -> None:
+        if any(c % 8 for c in self.channels) or not self.channels:
+            raise InputError(f"tokenizer channels must be multiples of 8, got {self.channels}")
+        if self.class_head not in CLASS_HEADS:
+            raise InputError(f"class_head must be one of {CLASS_HEADS}, got {self.class_head!r}")
+
     @classmethod
     def paper(cls) -> TokenizerConfig:
         return cls()
@@ -116,27 +126,23 @@ class TokenizerConfig:
 class Tokenizer(nn.Module):
     """Frames ``(b, t, x, y, z)`` int64 <-> codes ``(b, t, h, w)``; see the module docstring."""
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+    def __init__(self, cfg: TokenizerConfig, height: int = GRID_SHAPE[2]) -> None:
         super().__init__()
-        if any(c % 8 for c in cfg.channels) or not cfg.channels:
-            raise InputError(f"tokenizer channels must be multiples of 8, got {cfg.channels}")
-        if cfg.class_head not in CLASS_HEADS:
-            raise InputError(f"class_head must be one of {CLASS_HEADS}, got {cfg.class_head!r}")
         self.cfg = cfg
+        self.height = height  # Z of the grid; folded into channels
         self.embed = nn.Embedding(NUM_LABELS, cfg.class_dim)
         self.class_bias = nn.Parameter(torch.tensor(OCC3D_LABEL_SHARE).log())
-        self.height_bias = nn.Parameter(torch.zeros(cfg.height, NUM_LABELS))
+        self.height_bias = nn.Parameter(torch.zeros(height, NUM_LABELS))
         self.height_bias.requires_grad_(cfg.height_bias)
-        folded = cfg.height * cfg.class_dim
+        folded = height * cfg.class_dim
         self.encoder = _Encoder(folded, cfg)
-        self.temporal = nn.Sequential(
-            *[
-                ResidualMamba(cfg.code_dim, d_state=cfg.d_state, scan_method=cfg.scan_method)
-                for _ in range(cfg.temporal_layers if cfg.temporal_mamba else 0)
-            ]
-        )
+        layers = [
+            ResidualMamba(cfg.code_dim, d_state=cfg.d_state, scan_method=cfg.scan_method)
+            for _ in range(cfg.temporal_layers if cfg.temporal_mamba else 0)
+        ]
+        self.temporal = nn.Sequential(*layers)
         if cfg.temporal_zero_init:
-            for layer in self.temporal:
+            for layer in layers:
                 nn.init.zeros_(layer.mamba.out_proj.weight)
         self.quantizer = VectorQuantizer(
             cfg.num_codes,
@@ -147,7 +153,7 @@ class Tokenizer(nn.Module):
             dead_threshold=cfg.dead_threshold,
             kmeans_iters=cfg.kmeans_init,
         )
-        out_channels = cfg.height * (NUM_LABELS if cfg.class_head == "conv" else cfg.class_dim)
+        out_channels = height * (NUM_LABELS if cfg.class_head == "conv" else cfg.class_dim)
         self.decoder = _Decoder(out_channels, cfg)
 
     def forward(self, frames: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
@@ -208,7 +214,7 @@ class Tokenizer(nn.Module):
                 f"latents must be (b, t, h, w, {self.cfg.code_dim}), got {tuple(latents.shape)}"
             )
         factor = self.cfg.downsample
-        grid = (latents.shape[2] * factor, latents.shape[3] * factor, self.cfg.height)
+        grid = (latents.shape[2] * factor, latents.shape[3] * factor, self.height)
         logits = self._decode_latents(latents, grid)
         return logits.permute(0, 1, 5, 2, 3, 4)  # (b, t, k, x, y, z), a view
 
@@ -258,9 +264,9 @@ class Tokenizer(nn.Module):
             )
         factor = self.cfg.downsample
         x, y, z = frames.shape[2:]
-        if z != self.cfg.height or x % factor or y % factor:
+        if z != self.height or x % factor or y % factor:
             raise InputError(
-                f"frames must have z = {self.cfg.height} and x, y divisible by {factor}, "
+                f"frames must have z = {self.height} and x, y divisible by {factor}, "
                 f"got {tuple(frames.shape[2:])}"
             )
         if frames.numel() and (int(frames.min()) < 0 or int(frames.max()) >= NUM_LABELS):
@@ -332,8 +338,3 @@ CLASS_HEADS = ("table", "conv")
 
 def _norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(min(32, channels // 8), channels)
-
-
-def probs_from_logits(logits: Tensor) -> Tensor:
-    """Per-voxel class probabilities of tokenizer logits ``(b, t, 18, x, y, z)``."""
-    return F.softmax(logits.float(), dim=2)

@@ -3,7 +3,7 @@
 Examples::
 
     fsfnet train --data DIR --stage all --preset tiny --out runs/tiny
-    fsfnet train --data DIR --stage fusion --out runs/tiny --set train.fusion_epochs=8
+    fsfnet train --data DIR --stage fusion --out runs/tiny --set train.fusion.epochs=8
     torchrun --nproc_per_node 4 -m fsfnet.cli train --data DIR --preset paper --out runs/paper
 """
 
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="PART.FIELD=VALUE",
-        help="override one config field, e.g. train.fusion_lr=5e-4 (repeatable)",
+        help="override one config field, e.g. train.fusion.lr=5e-4 (repeatable)",
     )
     parser.add_argument("--out", type=Path, default=Path("runs/fsfnet"), help="output folder")
     again = parser.add_mutually_exclusive_group()  # where OUT holds an earlier run
@@ -65,10 +65,10 @@ def load_config(preset: str, config_file: Path | None, overrides: list[str]) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Train; print where the checkpoints and the metrics log are. Returns the exit status."""
+    from fsfnet.config import STAGES
     from fsfnet.errors import InputError
-    from fsfnet.train.config import STAGES
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, check_stage_folders, run_stages
+    from fsfnet.train.stages import StageRun, run_stages
 
     if not args.data.is_dir():
         raise InputError(f"--data must be a dataset folder, {args.data} is not a folder")
@@ -84,7 +84,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.preset, saved if keep_saved else args.config, args.overrides)
     stages = STAGES if args.stage == "all" else (args.stage,)
     run = StageRun(args.data, args.out, stages, resume=args.resume, overwrite=args.overwrite)
-    check_stage_folders(run)  # before the processes start
     ctx = init_distributed(args.device)
     if keep_saved and ctx.is_main:
         changes = f", changed by {len(args.overrides)} --set" if args.overrides else ""

@@ -57,7 +57,7 @@ class DistContext:
     def sampler(self, dataset: Dataset, *, shuffle: bool, seed: int) -> DistributedSampler:
         """A sampler giving this process its share (all of it for one process)."""
         return DistributedSampler(
-            dataset,  # type: ignore[arg-type]
+            dataset,
             num_replicas=self.world_size,
             rank=self.rank,
             shuffle=shuffle,

@@ -13,7 +13,7 @@ Each stage starts from the best checkpoint of the one before (``OUT/<stage>/best
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -22,13 +22,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from fsfnet.config import FSFNetConfig
+from fsfnet.config import STAGES, FSFNetConfig
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.train.checkpoint import check_writable, load_checkpoint, load_weights, newest_intact
-from fsfnet.train.config import STAGES
 from fsfnet.train.distributed import DistContext
-from fsfnet.train.trainer import FitResult, MetricsLog, Trainer
+from fsfnet.train.trainer import FitResult, MetricsLog, Stage, Trainer
 
 if TYPE_CHECKING:
     from fsfnet.models.fsfnet import FSFNet
@@ -37,6 +36,7 @@ if TYPE_CHECKING:
 
 WindowKey = tuple[str, int]
 M = TypeVar("M", bound=nn.Module)
+T = TypeVar("T")
 
 
 # -- the modules DistributedDataParallel wraps: forward(**inputs) -> (output, losses) ------
@@ -128,6 +128,24 @@ def _keys(batch: dict[str, Any]) -> list[WindowKey]:
     return [(str(s), int(t)) for s, t in zip(batch["scene"], starts, strict=True)]
 
 
+class WindowCache:
+    """Per-window results of a frozen part of the model (the BEV-flow forecast, codes, code
+    vectors), computed for the windows of a batch not seen before and kept on the CPU."""
+
+    def __init__(self) -> None:
+        self._items: dict[WindowKey, Any] = {}
+
+    def get(self, batch: dict[str, Any], compute: Callable[[list[int]], Sequence[T]]) -> list[T]:
+        """The batch's entries, in batch order; ``compute(rows)`` gives those of the batch rows
+        ``rows`` that are missing, one per row."""
+        keys = _keys(batch)
+        missing = [i for i, k in enumerate(keys) if k not in self._items]
+        if missing:
+            for i, value in zip(missing, compute(missing), strict=True):
+                self._items[keys[i]] = value
+        return [self._items[k] for k in keys]
+
+
 def _freeze(module: M) -> M:
     module.eval()
     module.requires_grad_(False)
@@ -154,12 +172,13 @@ def _argmax_labels(logits: torch.Tensor) -> torch.Tensor:
 # -- the stages -----------------------------------------------------------------------------
 
 
-class TokenizerStage:
+class TokenizerStage(Stage):
     """Stage 1: reconstruct whole windows (history + future frames) through the codebook."""
 
     name = "tokenizer"
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
+        super().__init__(model.cfg.train.tokenizer)
         self.device = device
         self.vq = model.vq
         self.module = TokenizerStep(model.tokenizer)
@@ -202,45 +221,47 @@ class TokenizerStage:
         return {"loss": float(np.mean(losses)), **_scores(metrics)}
 
 
-class PredictorStage:
+class PredictorStage(Stage):
     """Stage 2: future codes from history codes, against the frozen tokenizer's codes."""
 
     name = "predictor"
     validate_at_start = True  # the untrained predictor copies its input: the bar to beat
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
+        super().__init__(model.cfg.train.predictor)
         self.device = device
         self.tokenizer: Tokenizer = _freeze(model.tokenizer)
         self.predictor: Predictor = model.predictor
         self.vq = model.vq
         self.module = PredictorStep(model.predictor, self.tokenizer)
-        self.copy_lr_scale = model.cfg.train.predictor_copy_lr_scale
-        self._codes: dict[WindowKey, tuple[dict[str, torch.Tensor], torch.Tensor]] = {}
+        self._codes = WindowCache()
 
     def begin(self) -> None:
         """On a fresh start: the code embeddings start from the trained tokenizer codebook."""
-        self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
+        self.vq.sync_embeddings()
 
-    def param_groups(self, lr: float) -> list[dict[str, Any]]:
-        """The copy bonus at ``predictor_copy_lr_scale * lr``, the rest at ``lr``."""
-        copy = self.predictor.copy_logit
-        rest = [p for p in self.module.parameters() if p.requires_grad and p is not copy]
-        return [{"params": [copy], "lr": lr * self.copy_lr_scale}, {"params": rest, "lr": lr}]
+    def fast_parameters(self) -> list[nn.Parameter]:
+        """The copy bonus."""
+        return [self.predictor.copy_logit]
 
     @torch.no_grad()
     def _window_codes(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """``(predictor inputs, future codes)`` of a batch, from ``VQMamba.target_codes``
         (cached per window: the tokenizer is frozen)."""
-        keys = _keys(batch)
-        missing = [i for i, k in enumerate(keys) if k not in self._codes]
-        if missing:
-            history = _labels(batch, "history", self.device)[missing]
-            future = _labels(batch, "future", self.device)[missing]
+
+        def compute(rows: list[int]) -> list[tuple[dict[str, torch.Tensor], torch.Tensor]]:
+            history = _labels(batch, "history", self.device)[rows]
+            future = _labels(batch, "future", self.device)[rows]
             inputs, targets = self.vq.target_codes(history, future)
-            for j, i in enumerate(missing):
-                cached = {name: _compact(value[j]) for name, value in inputs.items()}
-                self._codes[keys[i]] = (cached, targets[j].to("cpu", torch.int32))
-        entries = [self._codes[k] for k in keys]
+            return [
+                (
+                    {name: _compact(value[j]) for name, value in inputs.items()},
+                    targets[j].to("cpu", torch.int32),
+                )
+                for j in range(len(rows))
+            ]
+
+        entries = self._codes.get(batch, compute)
         names = entries[0][0].keys()
         inputs = {n: torch.stack([e[0][n] for e in entries]).to(self.device) for n in names}
         inputs = {n: v.long() if n == "history_codes" else v.float() for n, v in inputs.items()}
@@ -286,31 +307,29 @@ def _compact(value: torch.Tensor) -> torch.Tensor:
     return value.to("cpu", dtype)
 
 
-class FusionStage:
+class FusionStage(Stage):
     """Stage 3: Quality Fusion of the BEV-flow and VQ-Mamba forecasts, and the planning head."""
 
     name = "fusion"
     validate_at_start = True  # the untrained fusion is the BEV-flow forecast: the bar to beat
 
     def __init__(self, model: FSFNet, device: torch.device) -> None:
+        super().__init__(model.cfg.train.fusion)
         self.device = device
-        self.tokenizer: Tokenizer = _freeze(model.tokenizer)
-        self.predictor: Predictor = _freeze(model.predictor)
-        self.vq = model.vq
+        _freeze(model.tokenizer)
+        _freeze(model.predictor)
         self.model = model
+        self.fusion = model.fusion
         train = model.cfg.train
         self.module = FusionStep(
             model.fusion, model.planning, train.planning_weight, train.planning_detach
         )
-        self._bev: dict[WindowKey, np.ndarray] = {}
-        self._latents: dict[WindowKey, torch.Tensor] = {}
-        self._quality: dict[WindowKey, torch.Tensor] = {}
-        self.table_lr_scale = train.fusion_table_lr_scale
-        self.val_steps = train.fusion_val_steps
+        self._bev = WindowCache()
+        self._vq = WindowCache()
 
-    def param_groups(self, lr: float) -> list[dict[str, Any]]:
-        """The fusion's per-voxel tables at ``fusion_table_lr_scale * lr``, the rest at ``lr``."""
-        fusion = self.module.fusion
+    def fast_parameters(self) -> list[nn.Parameter]:
+        """The fusion's per-voxel tables (gate, class weights, skip scale)."""
+        fusion = self.fusion
         tables = [
             fusion.gate_pair,
             fusion.gate_confidence,
@@ -321,67 +340,52 @@ class FusionStage:
         ]
         if fusion.gate_quality is not None:
             tables.append(fusion.gate_quality)
-        fast = {id(p) for p in tables}
-        rest = [p for p in self.module.parameters() if p.requires_grad and id(p) not in fast]
-        return [
-            {"params": [p for p in tables if p.requires_grad], "lr": lr * self.table_lr_scale},
-            {"params": rest, "lr": lr},
-        ]
+        return tables
 
     def clip_sets(self) -> list[list[nn.Parameter]]:
         """The fusion and the planning head clip their gradient norms apart: at the start
         the planning gradient is 10-100x the fusion's, and one joint norm scaled the fusion's
         steps by 0.01-0.1, swinging from step to step."""
-        step = self.module
         return [
             [p for p in part.parameters() if p.requires_grad]
-            for part in (step.fusion, step.planning)
+            for part in (self.fusion, self.model.planning)
         ]
 
     def _bev_forecast(self, batch: dict[str, Any]) -> torch.Tensor:
-        from fsfnet import bevflow
+        """``FSFNet.bev_forecast`` of the batch (B, F, X, Y, Z), cached per window."""
 
-        keys = _keys(batch)
-        missing = [i for i, k in enumerate(keys) if k not in self._bev]
-        if missing:
-            history = torch.as_tensor(batch["history"])[missing].numpy()
-            steps = int(torch.as_tensor(batch["future"]).shape[1])
-            motion = self.model.cfg.fusion.bev_motion
-            forecast = bevflow.forecast(np.ascontiguousarray(history), steps=steps, motion=motion)
-            for j, i in enumerate(missing):
-                self._bev[keys[i]] = forecast[j]
-        stacked = np.stack([self._bev[k] for k in keys])  # (B, F, X, Y, Z) uint8
+        def compute(rows: list[int]) -> list[np.ndarray]:
+            history = torch.as_tensor(batch["history"])[rows].numpy()
+            return list(self.model.bev_forecast(np.ascontiguousarray(history)))
+
+        stacked = np.stack(self._bev.get(batch, compute))  # (B, F, X, Y, Z) uint8
         return torch.from_numpy(stacked).to(self.device).long()
 
     @torch.no_grad()
     def _vq_probs(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """VQ-Mamba's forecast (B, F, 18, X, Y, Z) and the trust maps (B, F, 2, X, Y) or None,
-        as ``FSFNet.vq_forecast_with_quality``; the code vectors it decodes (and the maps) are
-        cached per window, so a window seen again only pays for the decoding."""
-        cfg = self.model.cfg.fusion
+        """``FSFNet.vq_forecast_with_quality`` of the batch: VQ-Mamba's forecast
+        (B, F, 18, X, Y, Z) and the trust maps (B, F, 2, X, Y) or None. What
+        ``FSFNet.fusion_latents`` gives is cached per window, so a window seen again only
+        pays for the decoding."""
         history = _labels(batch, "history", self.device)
-        if not cfg.vq_input:  # the no-vq ablation: VQ-Mamba is not run
-            return self.model.vq_forecast_with_quality(history)
-        keys = _keys(batch)
-        missing = [i for i, k in enumerate(keys) if k not in self._latents]
-        if missing:
-            if cfg.quality_inputs:
-                latents, quality = self.vq.forecast_with_quality(history[missing])
-            else:
-                latents, quality = self.vq.forecast_latents(history[missing]), None
-            latents = latents.cpu()
+
+        def compute(rows: list[int]) -> list[tuple[torch.Tensor | None, torch.Tensor | None]]:
+            latents, quality = self.model.fusion_latents(history[rows])
+            latents = None if latents is None else latents.cpu()
             quality = None if quality is None else quality.to("cpu", torch.float16)
-            for j, i in enumerate(missing):
-                self._latents[keys[i]] = latents[j]
-                if quality is not None:
-                    self._quality[keys[i]] = quality[j]
-        latents = torch.stack([self._latents[k] for k in keys]).to(self.device)
-        logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
-        # softmax over contiguous rows; returned as the (B, F, 18, X, Y, Z) view of them
-        probs = torch.softmax(logits, dim=-1).movedim(-1, 2)
-        if not cfg.quality_inputs:
-            return probs, None
-        return probs, torch.stack([self._quality[k] for k in keys]).to(self.device).float()
+            return [
+                (
+                    None if latents is None else latents[j],
+                    None if quality is None else quality[j],
+                )
+                for j in range(len(rows))
+            ]
+
+        entries = self._vq.get(batch, compute)
+        latents = _stacked([e[0] for e in entries], self.device)
+        probs = self.model.fusion_probs(latents, history)
+        quality = _stacked([e[1] for e in entries], self.device)
+        return probs, None if quality is None else quality.float()
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
         probs, quality = self._vq_probs(batch)
@@ -422,7 +426,13 @@ class FusionStage:
         }
 
 
-STAGE_TYPES: dict[str, Any] = {
+def _stacked(entries: list[torch.Tensor | None], device: torch.device) -> torch.Tensor | None:
+    """Cached per-window tensors stacked on ``device``; None where a window cached none."""
+    tensors = [e for e in entries if e is not None]
+    return torch.stack(tensors).to(device) if len(tensors) == len(entries) else None
+
+
+STAGE_TYPES: dict[str, type[TokenizerStage | PredictorStage | FusionStage]] = {
     "tokenizer": TokenizerStage,
     "predictor": PredictorStage,
     "fusion": FusionStage,
@@ -503,35 +513,31 @@ def _start_state(model: nn.Module, payload: dict[str, Any], stage: str) -> dict[
 
 def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, FitResult]:
     """Train the named stages in order into ``run.out``; return each stage's result."""
-    from fsfnet.data.loader import WindowDataset, collate
+    from fsfnet.data.loader import WindowDataset, make_loader
     from fsfnet.data.occ3d import OccWindows
 
-    cfg.train.check()
     check_stage_folders(run)
     torch.manual_seed(cfg.train.seed)
     h, f, grid = cfg.data.history, cfg.data.future, cfg.data.grid
     train_windows = OccWindows(run.data, "train", h, f, grid=grid)
     train_windows[0]  # reads one frame: a wrong grid fails here, before anything is written
-    train_set = WindowDataset(train_windows)  # type: ignore[arg-type]
-    val_set = WindowDataset(OccWindows(run.data, "val", h, f, grid=grid))  # type: ignore[arg-type]
+    train_set = WindowDataset(train_windows)
+    val_set = WindowDataset(OccWindows(run.data, "val", h, f, grid=grid))
     created = [p for p in (run.out / "config.json", run.out / "metrics.jsonl") if not p.exists()]
     if ctx.is_main:
         check_writable(run.out)
         cfg.save(run.out / "config.json")
     log = MetricsLog(run.out / "metrics.jsonl" if ctx.is_main else None)
-    loader_args = {
-        "batch_size": cfg.train.batch_size,
-        "num_workers": cfg.train.workers,
-        "collate_fn": collate,
-        "persistent_workers": cfg.train.workers > 0,
-    }
-    train_loader = torch.utils.data.DataLoader(
+    batch, workers = cfg.train.batch_size, cfg.train.workers
+    train_loader = make_loader(
         train_set,
+        batch,
+        workers=workers,
+        device=ctx.device,
         sampler=ctx.sampler(train_set, shuffle=True, seed=cfg.train.seed),
-        drop_last=len(train_set) >= cfg.train.batch_size * ctx.world_size,
-        **loader_args,  # type: ignore[arg-type]
+        drop_last=len(train_set) >= batch * ctx.world_size,
     )
-    val_loader = torch.utils.data.DataLoader(val_set, shuffle=False, **loader_args)  # type: ignore[arg-type]
+    val_loader = make_loader(val_set, batch, workers=workers, device=ctx.device)
 
     results: dict[str, FitResult] = {}
     try:
@@ -586,6 +592,5 @@ def _stage_trainer(
             )
         load_weights(model, _start_state(model, load_checkpoint(start), stage_name), start)
     stage = STAGE_TYPES[stage_name](model, ctx.device)
-    if hasattr(stage, "begin"):
-        stage.begin()
+    stage.begin()
     return Trainer(stage, *trainer_args)

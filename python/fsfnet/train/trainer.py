@@ -2,11 +2,12 @@
 
 A :class:`Stage` says what is trained (``module``, whose ``forward(**inputs)`` returns
 ``(output, losses)``), how a loader batch becomes its inputs (moving to the device and
-running the frozen parts) and how it is validated. :class:`Trainer` does the rest: AdamW
-with a warm-up + cosine schedule, gradient clipping, mixed precision on CUDA,
-DistributedDataParallel, a progress bar, the JSONL metrics log and the checkpoints
-(``epoch-NNN.pt`` per validated epoch, the newest ``keep_epochs`` kept; ``best.pt`` by
-validation mIoU; ``last.pt``).
+running the frozen parts), how it is validated, and, through hooks with defaults, what it
+does at a fresh start, which parameters learn faster and how gradients are clipped.
+:class:`Trainer` does the rest: AdamW with a warm-up + cosine schedule, gradient clipping,
+mixed precision on CUDA, DistributedDataParallel, a progress bar, the JSONL metrics log and
+the checkpoints (``epoch-NNN.pt`` per validated epoch, the newest ``keep_epochs`` kept;
+``best.pt`` by validation mIoU; ``last.pt``).
 """
 
 from __future__ import annotations
@@ -18,36 +19,63 @@ import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from torch import nn
 from tqdm import tqdm
 
+from fsfnet.config import StageSchedule, TrainConfig
 from fsfnet.errors import CheckpointError, TrainingError
 from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
-from fsfnet.train.config import TrainConfig
 from fsfnet.train.distributed import DistContext, unwrap
 
 CALIBRATION_STEPS = 3  # steps timed before a time-limited run starts planning its length
 VALIDATION_SHARE = 0.15  # part of a time budget kept for validation and checkpoints
 
 
-class Stage(Protocol):
-    """One training stage, as the trainer sees it (an optional ``validate_at_start = True``
-    validates and checkpoints the starting point of a fresh run, so ``best.pt`` is never worse
-    on validation than where the stage started)."""
+class Stage:
+    """One training stage, as the trainer sees it; a subclass sets ``name`` and ``module``
+    and implements :meth:`inputs` and :meth:`validate`, the hooks have defaults."""
 
     name: str
     module: nn.Module  # the trained part; forward(**inputs) -> (output, {"loss": ...})
+    # True: a fresh run validates and checkpoints its starting point, so best.pt is never
+    # worse on validation than where the stage started.
+    validate_at_start: bool = False
+
+    def __init__(self, schedule: StageSchedule) -> None:
+        self.fast_lr_scale = schedule.fast_lr_scale
 
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
         """The module's keyword inputs for a loader batch, on the device."""
-        ...
+        raise NotImplementedError
 
     def validate(self, module: nn.Module, batches: Iterable[dict[str, Any]]) -> dict[str, float]:
         """Validation metrics (``iou``, ``miou`` in percent, ``loss``, ...) over ``batches``."""
-        ...
+        raise NotImplementedError
+
+    def begin(self) -> None:
+        """Called once when a run of the stage starts afresh (not when it resumes)."""
+
+    def fast_parameters(self) -> list[nn.Parameter]:
+        """Parameters that learn at ``fast_lr_scale`` x the stage's lr (none by default)."""
+        return []
+
+    def param_groups(self, lr: float) -> list[dict[str, Any]]:
+        """The optimizer's groups: :meth:`fast_parameters` at ``fast_lr_scale * lr`` (when
+        there are any), every other trained parameter at ``lr``."""
+        fast = [p for p in self.fast_parameters() if p.requires_grad]
+        ids = {id(p) for p in fast}
+        rest = [p for p in self.module.parameters() if p.requires_grad and id(p) not in ids]
+        if not fast:
+            return [{"params": rest}]
+        return [{"params": fast, "lr": lr * self.fast_lr_scale}, {"params": rest, "lr": lr}]
+
+    def clip_sets(self) -> list[list[nn.Parameter]]:
+        """Sets of parameters whose gradient norms are clipped each on its own (one set, all
+        trained parameters, by default)."""
+        return [[p for p in self.module.parameters() if p.requires_grad]]
 
 
 class MetricsLog:
@@ -142,24 +170,18 @@ class Trainer:
         self.ctx = ctx
         self.out_dir = out_dir
         self.log = log
-        self.epochs = train_cfg.epochs(stage.name)
-        self.max_steps = train_cfg.steps(stage.name)
-        # validation inside an epoch too (updates best.pt only), where the stage asks for it
-        self.val_steps = int(getattr(stage, "val_steps", 0))
+        schedule = train_cfg.stage(stage.name)
+        self.epochs = schedule.epochs
+        self.max_steps = schedule.steps
+        self.val_steps = schedule.val_steps  # validation inside an epoch too (best.pt only)
         self.module = ctx.wrap(stage.module)
-        lr = train_cfg.lr(stage.name)
-        groups = getattr(stage, "param_groups", None)  # a stage may give parts their own lr
-        if groups:
-            params = groups(lr)
-        else:
-            params = [{"params": [p for p in stage.module.parameters() if p.requires_grad]}]
+        lr = schedule.lr
+        params = stage.param_groups(lr)
         self.optimizer = torch.optim.AdamW(decay_groups(params, train_cfg.weight_decay), lr=lr)
         # Each set of parameters has its gradient norm clipped on its own: a stage that trains
         # two heads on a summed loss (the fusion and the planning head) must not let the
         # larger gradient scale the other's steps down.
-        clip_sets = getattr(stage, "clip_sets", None)
-        trainable = [p for p in stage.module.parameters() if p.requires_grad]
-        self._clip_sets: list[list[nn.Parameter]] = clip_sets() if clip_sets else [trainable]
+        self._clip_sets = stage.clip_sets()
         self.plan = _Plan(1, train_cfg.warmup_steps, train_cfg.schedule, train_cfg.min_lr_ratio)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.plan.factor)
         use_amp = train_cfg.amp and ctx.device.type == "cuda"
@@ -223,7 +245,7 @@ class Trainer:
             disable=None if self.ctx.is_main else True,
             dynamic_ncols=True,
         )
-        if self.step == 0 and getattr(self.stage, "validate_at_start", False):
+        if self.step == 0 and self.stage.validate_at_start:
             # the untrained state is a candidate for best.pt (the fusion starts at BEV flow:
             # training must beat it on validation, or the stage hands on its starting point)
             last = self._checkpoint(self._validate(val_loader))
@@ -286,7 +308,7 @@ class Trainer:
         if not torch.isfinite(loss.detach()):
             raise TrainingError(
                 f"{self.stage.name} loss is {loss.item()} at step {self.step}; "
-                f"lower train.{self.stage.name}_lr or enable train.grad_clip"
+                f"lower train.{self.stage.name}.lr or enable train.grad_clip"
             )
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()

@@ -1,19 +1,20 @@
 //! Bindings of the fused selective scan: float32 arrays in, float32 arrays out, the core
 //! run without the GIL on the thread count torch uses.
 
-use numpy::{PyArrayDyn, PyReadonlyArrayDyn};
+use numpy::PyArrayDyn;
 use pyo3::prelude::*;
 
-use super::{borrow, check_threads, contents, detached, to_py, Input};
+use super::{detached, to_py, Array};
 use crate::scan::{scan_backward, scan_forward, ScanInputs, ScanShape};
+use crate::threads::check_threads;
 
 const FORM: &str = "a float32 array";
 
 /// The inputs, borrowed, and the scan's sizes (checked against every shape).
-struct Arrays<'a> {
+struct Arrays<'py> {
     shape: ScanShape,
-    required: [Input<'a, f32>; 5],         // u, delta, A, B, C
-    optional: [Option<Input<'a, f32>>; 3], // D, z, delta_bias
+    required: [Array<'py, f32>; 5],         // u, delta, A, B, C
+    optional: [Option<Array<'py, f32>>; 3], // D, z, delta_bias
     softplus: bool,
 }
 
@@ -22,67 +23,43 @@ impl Arrays<'_> {
         let [u, delta, a, b, c] = &self.required;
         let [d_skip, z, bias] = &self.optional;
         ScanInputs {
-            d_skip: d_skip.as_ref().map(|x| &x.data[..]),
-            z: z.as_ref().map(|x| &x.data[..]),
-            delta_bias: bias.as_ref().map(|x| &x.data[..]),
+            d_skip: d_skip.as_ref().map(Array::data),
+            z: z.as_ref().map(Array::data),
+            delta_bias: bias.as_ref().map(Array::data),
             softplus: self.softplus,
-            ..ScanInputs::new(self.shape, &u.data, &delta.data, &a.data, &b.data, &c.data)
+            ..ScanInputs::new(
+                self.shape,
+                u.data(),
+                delta.data(),
+                a.data(),
+                b.data(),
+                c.data(),
+            )
         }
     }
 }
 
-const REQUIRED: [&str; 5] = ["u", "delta", "A", "B", "C"];
-const OPTIONAL: [&str; 3] = ["D", "z", "delta_bias"];
-
-/// The borrowed numpy arrays, which must outlive the [`Arrays`] read from them.
-struct Held<'py> {
-    required: [PyReadonlyArrayDyn<'py, f32>; 5],
-    optional: [Option<PyReadonlyArrayDyn<'py, f32>>; 3],
-}
-
-fn hold<'py>(
+fn read<'py>(
     [u, delta, a, b, c]: [&Bound<'py, PyAny>; 5],
     [d, z, bias]: [Option<&Bound<'py, PyAny>>; 3],
-) -> PyResult<Held<'py>> {
+    softplus: bool,
+) -> PyResult<Arrays<'py>> {
     let required = [
-        borrow::<f32>(u, "u", FORM)?,
-        borrow::<f32>(delta, "delta", FORM)?,
-        borrow::<f32>(a, "A", FORM)?,
-        borrow::<f32>(b, "B", FORM)?,
-        borrow::<f32>(c, "C", FORM)?,
+        Array::read(u, "u", FORM)?,
+        Array::read(delta, "delta", FORM)?,
+        Array::read(a, "A", FORM)?,
+        Array::read(b, "B", FORM)?,
+        Array::read(c, "C", FORM)?,
     ];
-    let optional_array = |obj: Option<&Bound<'py, PyAny>>, name: &'static str| {
-        obj.map(|o| borrow::<f32>(o, name, FORM)).transpose()
-    };
     let optional = [
-        optional_array(d, "D")?,
-        optional_array(z, "z")?,
-        optional_array(bias, "delta_bias")?,
+        Array::optional(d, "D", FORM)?,
+        Array::optional(z, "z", FORM)?,
+        Array::optional(bias, "delta_bias", FORM)?,
     ];
-    Ok(Held { required, optional })
-}
-
-fn read<'a>(held: &'a Held<'_>, softplus: bool) -> PyResult<Arrays<'a>> {
-    let [u, delta, a, b, c] = &held.required;
-    let required = [
-        contents(u)?,
-        contents(delta)?,
-        contents(a)?,
-        contents(b)?,
-        contents(c)?,
-    ];
-    let shape = ScanShape::of(&required[0].shape, &required[2].shape, &required[3].shape)?;
-    for (name, input) in REQUIRED.iter().zip(&required) {
-        shape.check_dims(name, &input.shape)?;
-    }
-    let mut optional = [None, None, None];
-    for ((slot, name), array) in optional.iter_mut().zip(OPTIONAL).zip(&held.optional) {
-        if let Some(array) = array {
-            let input = contents(array)?;
-            shape.check_dims(name, &input.shape)?;
-            *slot = Some(input);
-        }
-    }
+    let shape = ScanShape::of_inputs(
+        required.each_ref().map(Array::shape),
+        optional.each_ref().map(|x| x.as_ref().map(Array::shape)),
+    )?;
     Ok(Arrays {
         shape,
         required,
@@ -116,19 +93,18 @@ pub(crate) fn selective_scan_forward<'py>(
     delta_softplus: bool,
     threads: Option<usize>,
 ) -> PyResult<Forward<'py>> {
-    let held = hold([u, delta, A, B, C], [D, z, delta_bias])?;
-    let arrays = read(&held, delta_softplus)?;
+    let arrays = read([u, delta, A, B, C], [D, z, delta_bias], delta_softplus)?;
     let parallel = parallel(threads)?;
-    let s = arrays.shape;
+    let (s, inputs) = (arrays.shape, arrays.inputs());
     let (y, last) = detached(py, threads.filter(|_| parallel), || {
         let mut y = crate::error::filled_vec("u", s.expected_len("y"), 0.0)?;
         let mut last = crate::error::filled_vec("u", s.expected_len("last_state"), 0.0)?;
-        scan_forward(&arrays.inputs(), parallel, &mut y, Some(&mut last))?;
+        scan_forward(&inputs, parallel, &mut y, Some(&mut last))?;
         Ok((y, last))
     })?;
     Ok((
-        to_py(py, s.dims("y"), y)?,
-        to_py(py, s.dims("last_state"), last)?,
+        to_py(py, &s.dims("y"), y)?,
+        to_py(py, &s.dims("last_state"), last)?,
     ))
 }
 
@@ -155,37 +131,32 @@ pub(crate) fn selective_scan_backward<'py>(
     grad_last: Option<&Bound<'py, PyAny>>,
     threads: Option<usize>,
 ) -> PyResult<Backward<'py>> {
-    let held = hold([u, delta, A, B, C], [D, z, delta_bias])?;
-    let arrays = read(&held, delta_softplus)?;
-    let s = arrays.shape;
-    let grad_y_array = borrow::<f32>(grad_y, "grad_y", FORM)?;
-    let gy = contents(&grad_y_array)?;
-    s.check_dims("grad_y", &gy.shape)?;
-    let last_array = grad_last
-        .map(|obj| borrow::<f32>(obj, "grad_last", FORM))
-        .transpose()?;
-    let g_last = last_array.as_ref().map(contents).transpose()?;
+    let arrays = read([u, delta, A, B, C], [D, z, delta_bias], delta_softplus)?;
+    let (s, inputs) = (arrays.shape, arrays.inputs());
+    let gy = Array::<f32>::read(grad_y, "grad_y", FORM)?;
+    s.check_dims("grad_y", gy.shape())?;
+    let g_last = Array::<f32>::optional(grad_last, "grad_last", FORM)?;
     if let Some(g) = &g_last {
-        s.check_dims("grad_last", &g.shape)?;
+        s.check_dims("grad_last", g.shape())?;
     }
     let parallel = parallel(threads)?;
+    let (gy, g_last) = (gy.data(), g_last.as_ref().map(Array::data));
     let g = detached(py, threads.filter(|_| parallel), || {
-        let g_last = g_last.as_ref().map(|g| &g.data[..]);
-        scan_backward(&arrays.inputs(), &gy.data, g_last, parallel)
+        scan_backward(&inputs, gy, g_last, parallel)
     })?;
     let optional = |name: &str, grad: Vec<f32>| -> PyResult<Option<Grad<'py>>> {
         match grad.is_empty() {
             true => Ok(None),
-            false => Ok(Some(to_py(py, s.dims(name), grad)?)),
+            false => Ok(Some(to_py(py, &s.dims(name), grad)?)),
         }
     };
     Ok((
         [
-            to_py(py, s.dims("u"), g.u)?,
-            to_py(py, s.dims("delta"), g.delta)?,
-            to_py(py, s.dims("A"), g.a)?,
-            to_py(py, s.dims("B"), g.b)?,
-            to_py(py, s.dims("C"), g.c)?,
+            to_py(py, &s.dims("u"), g.u)?,
+            to_py(py, &s.dims("delta"), g.delta)?,
+            to_py(py, &s.dims("A"), g.a)?,
+            to_py(py, &s.dims("B"), g.b)?,
+            to_py(py, &s.dims("C"), g.c)?,
         ],
         [
             optional("D", g.d_skip)?,

@@ -166,7 +166,7 @@ def print_stats(root: object, grid: tuple[int, int, int]) -> None:
         frames = [
             [load_labels(f.path, grid, ("semantics",))["semantics"] for f in s.frames]
             for s in scenes
-        ]  # type: ignore[arg-type]
+        ]
         counts = label_counts(f for scene in frames for f in scene)
         pairs = [(scene[t], scene[t + 1]) for scene in frames for t in range(len(scene) - 1)]
         free = counts[-1] / max(counts.sum(), 1)

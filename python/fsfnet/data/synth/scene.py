@@ -189,7 +189,7 @@ def make_scene(rng: np.random.Generator, frames: int, config: SynthConfig) -> Sc
     agents = make_agents(
         town, world, np.concatenate([xy, yaw[:, None]], axis=1), rng, frames, config.density
     )
-    sensors = sensors_for(grid)  # type: ignore[arg-type]
+    sensors = sensors_for(grid)
     cropper = _Cropper(world, grid)  # type: ignore[arg-type]
 
     if config.occlusion or config.holes > 0:

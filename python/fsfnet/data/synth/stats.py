@@ -10,29 +10,19 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from fsfnet.labels import CLASS_NAMES, FREE, NUM_SEMANTIC
+from fsfnet.labels import (
+    CLASS_NAMES,
+    FREE,
+    NUM_SEMANTIC,
+    OCC3D_FREE_FRACTION,
+    OCC3D_OCCUPIED_PERCENT,
+)
 
-# Share of each class among the occupied voxels of real Occ3D-nuScenes (DESIGN.md), percent.
-REAL_OCCUPIED_PERCENT: dict[str, float] = {
-    "others": 0.17,
-    "barrier": 0.35,
-    "bicycle": 0.03,
-    "bus": 0.4,
-    "car": 3.1,
-    "construction_vehicle": 0.13,
-    "motorcycle": 0.03,
-    "pedestrian": 0.4,
-    "traffic_cone": 0.08,
-    "trailer": 0.4,
-    "truck": 1.1,
-    "driveable_surface": 32.0,
-    "other_flat": 0.8,
-    "sidewalk": 9.4,
-    "terrain": 11.2,
-    "manmade": 19.3,
-    "vegetation": 21.2,
-}
-REAL_FREE_FRACTION = 0.775
+# Share of each class among the occupied voxels of real Occ3D-nuScenes, percent.
+REAL_OCCUPIED_PERCENT: dict[str, float] = dict(
+    zip(CLASS_NAMES[:NUM_SEMANTIC], OCC3D_OCCUPIED_PERCENT, strict=True)
+)
+REAL_FREE_FRACTION = OCC3D_FREE_FRACTION
 
 
 def real_distribution() -> np.ndarray:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm  # type: ignore[import-untyped]
+from tqdm import tqdm
 
 from fsfnet.data.occ3d import info_file_name
 from fsfnet.data.synth.scene import SceneData, SynthConfig, make_scene
