@@ -192,14 +192,14 @@ def main() -> None:
 
     # the paper's form of the predictor (raw history codes, code loss only): the demo's
     # ego-aligned predictor and voxel loss train in `fsfnet demo` and bench_train.py
-    pred_cfg = dataclasses.replace(
+    pred_cfg = dataclasses.replace(pred_cfg, ego_align=False, voxel_loss=0.0)
+    predictor = Predictor(
         pred_cfg,
         num_codes=tok_cfg.num_codes,
         code_dim=tok_cfg.code_dim,
-        ego_align=False,
-        voxel_loss=0.0,
+        history=HISTORY,
+        future=FUTURE,
     )
-    predictor = Predictor(pred_cfg)
     predictor.init_embeddings(tokenizer.quantizer.codebook.detach())
     with torch.no_grad():
         train_codes = torch.cat([tokenizer.encode(chunk) for chunk in train.split(4)])

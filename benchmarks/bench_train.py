@@ -170,7 +170,7 @@ def training_throughput(args: argparse.Namespace, threads: int) -> None:
         loader_rate = count / (time.perf_counter() - started)
 
         overrides = [f"data.grid={list(grid)}", "train.val_batches=1", "train.log_every=1"]
-        overrides += [f"train.{s}_steps={args.steps}" for s in ("tokenizer", "predictor", "fusion")]
+        overrides += [f"train.{s}.steps={args.steps}" for s in ("tokenizer", "predictor", "fusion")]
         cfg = FSFNetConfig.preset("tiny").override(overrides)
         out = Path(tmp) / "run"
         run_stages(cfg, StageRun(data, out), DistContext())

@@ -23,6 +23,7 @@ import torch
 
 from fsfnet.data.occ3d import OccWindows
 from fsfnet.data.synth import generate
+from fsfnet.evaluate.command import checkpoint_data_config
 from fsfnet.evaluate.methods import Method, Renamed, build_method, display_name
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.ego_align import align_history
@@ -54,8 +55,7 @@ def main() -> None:
     if args.ablation:
         no_vq = args.demo / "train" / "no-vq" / "fusion" / "best.pt"
         methods.append(Renamed("no-vq", build_method("fsfnet", str(no_vq), "cpu")))
-    model_cfg = torch.load(checkpoint, map_location="cpu", weights_only=True)["config"]["data"]
-    grid = tuple(model_cfg["grid"])
+    grid = checkpoint_data_config(str(checkpoint))["grid"]
     splits = {"demo test scenes (seen world)": (args.demo / "data", "test")}
     for name, knobs in WORLDS.items():
         folder = args.out / name.replace(", ", "-")
