@@ -164,7 +164,7 @@ def main() -> None:
     print(f"train windows {tuple(train.shape)}, val windows {tuple(val.shape)}")
     print(f"tokenizer {tok_cfg}")
 
-    tokenizer = Tokenizer(tok_cfg)
+    tokenizer = Tokenizer(tok_cfg, height=GRID[2])
     steps, seconds = fit(
         tokenizer,
         random_batches(train, args.batch, args.seed),

@@ -156,7 +156,7 @@ def training_throughput(args: argparse.Namespace, threads: int) -> None:
     from fsfnet.data.occ3d import OccWindows
     from fsfnet.data.synth import generate
     from fsfnet.train.distributed import DistContext
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.runner import StageRun, run_stages
 
     grid = tuple(args.grid)
     with tempfile.TemporaryDirectory(prefix="fsfnet-bench-train-") as tmp:

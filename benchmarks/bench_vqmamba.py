@@ -95,7 +95,7 @@ def bench_scan(
 def bench_models(repeats: int, device: torch.device) -> None:
     print(f"\n## Paper preset on {device} (batch 1, 4 frames of 200 x 200 x 16)\n")
     torch.manual_seed(0)
-    tokenizer = Tokenizer(TokenizerConfig.paper()).to(device).eval()
+    tokenizer = Tokenizer(TokenizerConfig.paper(), height=16).to(device).eval()
     sizes = {"num_codes": 512, "code_dim": 128, "history": 4, "future": 4}  # the paper's
     predictor = Predictor(PredictorConfig.paper(), **sizes).to(device).eval()
     frames = torch.randint(0, 18, (1, 4, 200, 200, 16), device=device)
@@ -116,7 +116,7 @@ def bench_models(repeats: int, device: torch.device) -> None:
                 fn()
 
         print(f"| {name} | {params:,} | {timed(run, repeats, device):.2f} |")
-    tiny = sum(p.numel() for p in Tokenizer(TokenizerConfig.tiny()).parameters())
+    tiny = sum(p.numel() for p in Tokenizer(TokenizerConfig.tiny(), height=16).parameters())
     tiny_sizes = {**sizes, "code_dim": TokenizerConfig.tiny().code_dim}
     tiny_pred = sum(p.numel() for p in Predictor(PredictorConfig.tiny(), **tiny_sizes).parameters())
     print(f"\ntiny preset: tokenizer {tiny:,} parameters, predictor {tiny_pred:,}")

@@ -25,11 +25,11 @@ WORKER = textwrap.dedent(
     from fsfnet.config import FSFNetConfig
     from fsfnet.models.fsfnet import FSFNet
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.runner import StageRun, run_stages
 
     data, out = Path(sys.argv[1]), Path(sys.argv[2])
     cfg = FSFNetConfig.preset("tiny").override(
-        ["data.grid=[32,32,16]", "train.tokenizer_steps=2", "train.val_batches=1",
+        ["data.grid=[32,32,16]", "train.tokenizer.steps=2", "train.val_batches=1",
          "train.warmup_steps=0", "train.log_every=1"]
     )
     torch.manual_seed(cfg.train.seed)  # the same initialisation run_stages starts from

@@ -319,6 +319,10 @@ def test_data_sizes_default_to_the_checkpoints(dataset: Path, tmp_path: Path) ->
     torch.save({"model": {}}, checkpoint)
     with pytest.raises(CheckpointError, match=r"model\.pt"):
         open_data(parser.parse_args(base))
+    bad = {"data": {"history": 1, "future": 2, "grid": list(GRID)}}
+    torch.save({**layout, "config": bad, "model": {}}, checkpoint)
+    with pytest.raises(CheckpointError, match=r"invalid config: data\.history must be >= 2"):
+        open_data(parser.parse_args(base))
     whole = checkpoint.read_bytes()
     for damaged in (b"not a checkpoint at all", whole[: len(whole) // 2]):
         checkpoint.write_bytes(damaged)

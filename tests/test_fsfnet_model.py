@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,7 @@ import pytest
 import torch
 
 from fsfnet import bevflow
-from fsfnet.config import FSFNetConfig
+from fsfnet.config import DataConfig, FSFNetConfig
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.evaluate.methods import ModelMethod
 from fsfnet.geometry import homography_from_motion, relative_motion, trajectory_in_frame, yaw_pose
@@ -190,10 +191,15 @@ def test_bad_input_is_refused() -> None:
         ModelMethod(model, "magic")
     with pytest.raises(InputError, match="return_traj"):
         model.forecast(history, return_traj=True, variant="vq-mamba")
-    with pytest.raises(InputError, match="feature_dim"):
-        FSFNet(_config().override(["planning.feature_dim=7"]))
-    with pytest.raises(InputError, match="heights"):
-        FSFNet(_config().override(["fusion.heights=8"]))
+    # sizes that follow from others are not fields: they cannot disagree
+    with pytest.raises(InputError, match=r"planning\.feature_dim is not a field"):
+        _config().override(["planning.feature_dim=7"])
+    with pytest.raises(InputError, match=r"fusion\.heights is not a field"):
+        _config().override(["fusion.heights=8"])
+    changed = _config()
+    changed.data.future = 9  # assigned after the config was made: checked where it is used
+    with pytest.raises(InputError, match=r"data\.future must not exceed"):
+        FSFNet(changed)
 
 
 def test_wrong_checkpoints_raise_checkpoint_error(tmp_path: Path) -> None:
@@ -214,6 +220,7 @@ def test_wrong_checkpoints_raise_checkpoint_error(tmp_path: Path) -> None:
         "config": {**good, "config": {**good["config"], "fusion": {"nonsense": 1}}},
         "weights": {**good, "model": {k: v for k, v in good["model"].items() if "head" not in k}},
     }
+    cases["model"] = {**good, "model": None}
     for name, checkpoint in cases.items():
         path = tmp_path / f"{name}.pt"
         torch.save(checkpoint, path)
@@ -225,7 +232,8 @@ def test_paper_fusion_and_planning_on_a_full_grid() -> None:
     # One forward at the paper's sizes (one future frame) on the CPU: shapes and the start
     # from the gated coarse fusion and the constant-velocity trajectory.
     torch.manual_seed(0)
-    fusion, planning = QualityFusion(FusionConfig.paper()), PlanningHead(PlanningConfig.paper(), 32)
+    fusion = QualityFusion(FusionConfig.paper(), heights=16)
+    planning = PlanningHead(PlanningConfig.paper(), feature_dim=32)
     gen = torch.Generator().manual_seed(0)
     bev = torch.randint(0, 18, (1, 1, 200, 200, 16), generator=gen)
     probs = torch.softmax(torch.randn(1, 1, 18, 200, 200, 16, generator=gen), dim=2)
@@ -325,3 +333,16 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
     tiny = FSFNetConfig.preset("tiny")
     assert tiny.predictor.ego_align and tiny.planning.extrapolation == "constant-acceleration"
     assert not FSFNetConfig.preset("paper").predictor.ego_align  # the paper's predictor
+
+
+def test_a_grid_of_eight_heights_reaches_every_part() -> None:
+    # the grid's Z is handed to the tokenizer, the fusion (and so the whole forecast)
+    cfg = dataclasses.replace(
+        FSFNetConfig.preset("tiny"), data=DataConfig(history=HISTORY, future=2, grid=(16, 16, 8))
+    )
+    model = FSFNet(cfg).eval()
+    assert model.tokenizer.height == 8 and model.fusion.heights == 8
+    history = np.random.default_rng(0).integers(0, 18, (HISTORY, 16, 16, 8), dtype=np.uint8)
+    labels, traj = model.forecast(history, return_traj=True)
+    assert labels.shape == (2, 16, 16, 8) and traj.shape == (2, 2)
+    assert model.vq_forecast(torch.from_numpy(history)[None]).shape == (1, 2, 18, 16, 16, 8)

@@ -31,7 +31,7 @@ def _inputs(
 
 def test_shapes_and_loss_terms() -> None:
     torch.manual_seed(0)
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     bev, probs, target = _inputs()
     out, losses = fusion(bev, probs, target)
     assert out.logits.shape == (2, 2, C, 12, 10, 16)
@@ -48,7 +48,7 @@ def test_shapes_and_loss_terms() -> None:
 def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
     # The U-Net's head starts at zero, so the logits are skip_scale * F_p with
     # w = sigmoid(gate_init) everywhere.
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     bev, probs, _ = _inputs(b=1, f=1, seed=1)
     out, _ = fusion(bev, probs)
     vq = probs.argmax(dim=2)
@@ -60,7 +60,7 @@ def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
 
 def test_untrained_fusion_forecasts_the_bev_flow_labels() -> None:
     # The gate starts towards the BEV flow: before training, FSF-Net is BEV-Flow exactly.
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     bev, probs, _ = _inputs(b=2, f=3, seed=4)
     assert bool((bev != probs.argmax(dim=2)).float().mean() > 0.5)  # they mostly disagree
     assert torch.equal(fusion(bev, probs)[0].logits.argmax(dim=2), bev)
@@ -68,7 +68,7 @@ def test_untrained_fusion_forecasts_the_bev_flow_labels() -> None:
 
 def test_every_parameter_gets_a_gradient() -> None:
     torch.manual_seed(0)
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     torch.nn.init.normal_(fusion.head.weight, std=0.1)  # open the U-Net path
     for param in (fusion.gate_pair, fusion.gate_confidence, fusion.rank_log_weight):
         torch.nn.init.normal_(param, std=0.5)
@@ -85,7 +85,7 @@ def test_every_parameter_gets_a_gradient() -> None:
 
 
 def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     with torch.no_grad():
         for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
             param.normal_(std=30.0)
@@ -104,7 +104,7 @@ def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
         assert float(w.max()) <= 1.0
         assert float(w.min()) < 0.01 and float(w.max()) > 0.99  # it can open and close
     # A pair (BEV 4, VQ 11) with a strongly positive gate on both classes picks VQ's label.
-    pair_fusion = QualityFusion(FusionConfig.tiny())
+    pair_fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     with torch.no_grad():
         pair_fusion.gate_pair[4, 11] = 20.0
     bev_one = torch.full((1, 1, 2, 2, 16), 4)
@@ -117,7 +117,7 @@ def test_coarse_fusion_matches_a_per_voxel_loop() -> None:
     # With the U-Net's head at zero the logits are skip_scale * F_p^T (Eq. 8-10); rebuild
     # them voxel by voxel from the parameters with plain NumPy.
     torch.manual_seed(6)
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     with torch.no_grad():
         for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
             param.normal_()
@@ -159,7 +159,7 @@ def test_class_weight_ranks_hand_computed() -> None:
     expected.update({c: 4 + i for i, c in enumerate(absent)})
     assert ranks == [expected[c] for c in range(C)]
 
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     with torch.no_grad():
         fusion.rank_log_weight.copy_(torch.arange(C) * 0.1)
     alpha = fusion.class_weights(labels.reshape(1, 3, 4, 1))[0]
@@ -190,7 +190,7 @@ def test_fusion_learns_to_pick_the_right_input() -> None:
     confidence = torch.where(confident, 0.9, 0.3)[:, :, None]
     probs = F.one_hot(vq, C).permute(0, 1, 5, 2, 3, 4) * confidence + (1 - confidence) / C
     target = torch.where(confident, vq, bev)
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     optimizer = torch.optim.Adam(fusion.parameters(), lr=0.1)
     for _ in range(15):
         optimizer.zero_grad()
@@ -207,7 +207,7 @@ def test_fusion_learns_to_pick_the_right_input() -> None:
 
 
 def test_bad_inputs_are_refused() -> None:
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     bev, probs, target = _inputs(b=1, f=1, x=4, y=4)
     with pytest.raises(InputError, match="vq_probs"):
         fusion(bev, probs[:, :, :17])
@@ -220,12 +220,12 @@ def test_bad_inputs_are_refused() -> None:
     with pytest.raises(InputError, match="target"):
         fusion(bev, probs, target[..., :3, :])
     with pytest.raises(InputError, match="channels"):
-        QualityFusion(FusionConfig(channels=(8, 16)))
+        QualityFusion(FusionConfig(channels=(8, 16)), heights=16)
 
 
 def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
     torch.manual_seed(3)
-    fusion = QualityFusion(FusionConfig.tiny())
+    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
     fusion.cfg = dataclasses.replace(FusionConfig.tiny(), vq_input=False)
     with torch.no_grad():
         torch.nn.init.normal_(fusion.head.weight, std=0.1)  # a trained-looking head
@@ -242,7 +242,7 @@ def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
 
 def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
     cfg = dataclasses.replace(FusionConfig.tiny(), quality_inputs=True)
-    fusion = QualityFusion(cfg)
+    fusion = QualityFusion(cfg, heights=16)
     bev, probs, _ = _inputs(b=1, f=2, seed=4)
     low, high = torch.zeros(1, 2, 2, 12, 10), torch.ones(1, 2, 2, 12, 10)
     # untrained: the gate weights of the maps are zero and the U-Net's head is zero
@@ -260,4 +260,4 @@ def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
     with pytest.raises(InputError, match="needs quality maps"):
         fusion(bev, probs)
     with pytest.raises(InputError, match="quality_inputs is off"):
-        QualityFusion(FusionConfig.tiny())(bev, probs, quality=low)
+        QualityFusion(FusionConfig.tiny(), heights=16)(bev, probs, quality=low)

@@ -68,3 +68,7 @@ def test_plain_sequences_and_bad_arguments(tmp_path: Path) -> None:
         make_loader(samples, batch_size=0)
     with pytest.raises(InputError, match="workers"):
         make_loader(samples, workers=-1)
+    with pytest.raises(InputError, match="sampler"):
+        make_loader(samples, shuffle=True, sampler=torch.utils.data.SequentialSampler(samples))
+    ordered = make_loader(samples, 2, sampler=torch.utils.data.SequentialSampler(samples))
+    assert [b["x"].tolist() for b in ordered] == [b["x"].tolist() for b in batches]

@@ -47,7 +47,7 @@ def _log(out: Path) -> list[dict]:
 def test_overwrite_starts_from_an_empty_stage_folder(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     assert (
-        _train(dataset, out, "--set", "train.tokenizer_epochs=4", "--set", "train.keep_epochs=3")
+        _train(dataset, out, "--set", "train.tokenizer.epochs=4", "--set", "train.keep_epochs=3")
         == 0
     )
     assert _names(out / "tokenizer") == [
@@ -58,7 +58,7 @@ def test_overwrite_starts_from_an_empty_stage_folder(dataset: Path, tmp_path: Pa
         "last.pt",
     ]
     # a shorter run over it: only its own files are left, none of the old run's epochs
-    assert _train(dataset, out, "--overwrite", "--set", "train.tokenizer_epochs=1") == 0
+    assert _train(dataset, out, "--overwrite", "--set", "train.tokenizer.epochs=1") == 0
     assert _names(out / "tokenizer") == ["best.pt", "epoch-001.pt", "last.pt"]
     for name in ("best.pt", "last.pt"):
         assert load_checkpoint(out / "tokenizer" / name)["step"] == 1
@@ -80,7 +80,7 @@ def test_a_failed_write_is_one_clear_error_and_resume_finds_the_intact_checkpoin
         real_save(payload, handle)  # type: ignore[arg-type]
 
     monkeypatch.setattr(checkpoint_module.torch, "save", disk_fills_up)
-    assert _train(dataset, out, "--set", "train.tokenizer_epochs=3") == 2
+    assert _train(dataset, out, "--set", "train.tokenizer.epochs=3") == 2
     err = capsys.readouterr().err
     assert "cannot write checkpoint" in err and "epoch-002.pt" in err and "Traceback" not in err
     assert not list((out / "tokenizer").glob("*.tmp"))  # no partial file is left
@@ -122,7 +122,7 @@ def test_a_checkpoint_says_which_stages_it_holds_trained(
     dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
     out = tmp_path / "run"
-    steps = ["--set", "train.tokenizer_steps=1", "--set", "train.predictor_steps=1"]
+    steps = ["--set", "train.tokenizer.steps=1", "--set", "train.predictor.steps=1"]
     assert _train(dataset, out, *steps, stage="tokenizer") == 0
     tokenizer = str(out / "tokenizer" / "best.pt")
     for method in ("fsfnet", "vq-mamba"):

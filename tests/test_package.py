@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -83,3 +84,19 @@ def test_a_config_of_the_earlier_layout_reads_as_the_same_config() -> None:
         tiny.override(["train.fusion=1"])
     with pytest.raises(fsfnet.InputError, match=r"train\.fusion\.lr must be > 0"):
         tiny.override(["train.fusion.lr=0"])
+    with pytest.raises(fsfnet.InputError, match=r"train\.<stage>\.epochs must be in"):
+        StageSchedule(epochs=-1)
+    with pytest.raises(fsfnet.InputError, match=r"data\.history must be >= 2"):
+        tiny.override(["data.history=1"])
+    with pytest.raises(fsfnet.InputError, match=r"data\.future must not exceed"):
+        tiny.override(["data.future=9"])
+    with pytest.raises(fsfnet.InputError, match=r"train\.fusion must be a StageSchedule"):
+        dataclasses.replace(tiny.train, fusion=1)
+    stored = old.to_dict()
+    stored["tokenizer"]["height"] = 8  # an earlier config whose stored size disagrees
+    with pytest.raises(fsfnet.InputError, match=r"tokenizer\.height = 8 disagrees"):
+        FSFNetConfig.from_dict(stored)
+    both = old.to_dict()
+    both["train"]["fusion_lr"] = 0.1
+    with pytest.raises(fsfnet.InputError, match="gives both"):
+        FSFNetConfig.from_dict(both)

@@ -43,7 +43,7 @@ def test_paper_preset_shapes_on_a_full_sequence() -> None:
     cfg = TokenizerConfig.paper()
     assert (cfg.num_codes, cfg.code_dim, cfg.downsample) == (512, 128, 4)
     # Lovasz on a voxel sample: sorting all 2.56 M voxels per class would dominate the test.
-    tokenizer = Tokenizer(dataclasses.replace(cfg, lovasz_voxels=100_000))
+    tokenizer = Tokenizer(dataclasses.replace(cfg, lovasz_voxels=100_000), height=16)
     frames = torch.randint(0, 18, (1, 4, 200, 200, 16))
     with torch.no_grad():
         logits, losses = tokenizer(frames)

@@ -46,7 +46,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("run")
-    steps = [f"train.{s}_steps=2" for s in ("tokenizer", "predictor", "fusion")]
+    steps = [f"train.{s}.steps=2" for s in ("tokenizer", "predictor", "fusion")]
     args = ["train", "--data", str(dataset), "--stage", "all", "--out", str(out), *SMALL]
     for item in steps:
         args += ["--set", item]
@@ -216,7 +216,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(
 def test_resume_continues_the_step_count_exactly(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     args = ["train", "--data", str(dataset), "--stage", "tokenizer", "--out", str(out), *SMALL]
-    args += ["--set", "train.tokenizer_epochs=2", "--set", "train.warmup_steps=0"]
+    args += ["--set", "train.tokenizer.epochs=2", "--set", "train.warmup_steps=0"]
     assert main(args) == 0
     stage = out / "tokenizer"
     uninterrupted = load_checkpoint(stage / "last.pt")
@@ -250,7 +250,7 @@ def test_resume_keeps_the_runs_config_and_a_failed_start_writes_none(
 ) -> None:
     out = tmp_path / "run"
     base = ["train", "--data", str(dataset), "--stage", "tokenizer", "--device", "cpu"]
-    args = [*base, "--out", str(out), *SMALL, "--set", "train.tokenizer_epochs=1"]
+    args = [*base, "--out", str(out), *SMALL, "--set", "train.tokenizer.epochs=1"]
     assert main(args) == 0
     saved = (out / "config.json").read_text()
     # no --set this time: the run's grid and epoch count, not the preset's 200 x 200 and 8
@@ -259,7 +259,7 @@ def test_resume_keeps_the_runs_config_and_a_failed_start_writes_none(
     assert (out / "config.json").read_text() == saved
     assert load_checkpoint(out / "tokenizer" / "last.pt")["epoch"] == 1
     # the newest keep_epochs epoch checkpoints stay, best.pt and last.pt with them
-    longer = [*args[:-1], "train.tokenizer_epochs=4", "--set", "train.keep_epochs=2"]
+    longer = [*args[:-1], "train.tokenizer.epochs=4", "--set", "train.keep_epochs=2"]
     assert main([*longer, "--out", str(tmp_path / "keep")]) == 0
     kept = sorted(p.name for p in (tmp_path / "keep" / "tokenizer").glob("*.pt"))
     assert kept == ["best.pt", "epoch-003.pt", "epoch-004.pt", "last.pt"]
@@ -357,7 +357,7 @@ def test_fusion_with_trust_maps_trains_and_reads_what_inference_computes(
     for stage in ("tokenizer", "predictor"):
         shutil.copytree(trained / stage, out / stage)
     args = ["train", "--data", str(dataset), "--stage", "fusion", "--out", str(out), *SMALL]
-    args += ["--set", "fusion.quality_inputs=true", "--set", "train.fusion_steps=2"]
+    args += ["--set", "fusion.quality_inputs=true", "--set", "train.fusion.steps=2"]
     assert main(args) == 0
     model = FSFNet.load(out / "fusion" / "best.pt", "cpu")
     assert model.cfg.fusion.quality_inputs

@@ -126,7 +126,7 @@ def find_homography(
         _float64(dst_pts, "dst_pts", form),
         ransac_threshold=ransac_threshold,
         max_iters=max_iters,
-        confidence=float(confidence),
+        confidence=confidence,
         seed=seed,
         refine=bool(refine),
     )

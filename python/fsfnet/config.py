@@ -27,6 +27,7 @@ PRESETS = ("paper", "tiny")
 STAGES = ("tokenizer", "predictor", "fusion")  # the training stages, in order
 MAX_COUNT = 10**9  # epochs or steps beyond any run (larger ones overflow the schedule)
 SCHEDULES = ("cosine", "constant")
+_SOME_STAGE = "train.<stage>"  # how a schedule names itself in errors before it has a place
 
 
 @dataclass
@@ -36,6 +37,11 @@ class DataConfig:
     grid: tuple[int, int, int] = (200, 200, 16)
 
     def __post_init__(self) -> None:
+        grid = self.grid
+        if not isinstance(grid, tuple) or not all(isinstance(g, int) for g in grid):
+            raise InputError(f"data.grid must be a tuple of three ints (X, Y, Z), got {grid!r}")
+        if not isinstance(self.history, int) or not isinstance(self.future, int):
+            raise InputError(f"data.history and data.future must be ints, got {self!r}")
         if self.history < 2 or self.future < 1:
             raise InputError(
                 f"data.history must be >= 2 and data.future >= 1, got {self.history}, {self.future}"
@@ -72,8 +78,11 @@ class StageSchedule:
     # the demo's time-limited fusion is shorter than an epoch.
     val_steps: int = 0
 
-    def check(self, stage: str) -> None:
-        where = f"train.{stage}"
+    def __post_init__(self) -> None:
+        self.check(_SOME_STAGE)
+
+    def check(self, where: str) -> None:
+        """Raise :class:`InputError` naming the first bad field as ``where.field``."""
         for name in ("epochs", "steps"):
             value = getattr(self, name)
             if not 0 <= value <= MAX_COUNT:
@@ -121,7 +130,10 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for stage in STAGES:
-            self.stage(stage).check(stage)
+            schedule = getattr(self, stage)
+            if not isinstance(schedule, StageSchedule):
+                raise InputError(f"train.{stage} must be a StageSchedule, got {schedule!r}")
+            schedule.check(f"train.{stage}")
         for name in ("batch_size", "val_every", "log_every"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -143,10 +155,14 @@ class TrainConfig:
 
     def stage(self, name: str) -> StageSchedule:
         """The schedule of stage ``name`` (one of :data:`STAGES`)."""
-        if name not in STAGES:
+        schedules = {
+            "tokenizer": self.tokenizer,
+            "predictor": self.predictor,
+            "fusion": self.fusion,
+        }
+        if name not in schedules:
             raise InputError(f"stage must be one of {STAGES}, got {name!r}")
-        schedule: StageSchedule = getattr(self, name)
-        return schedule
+        return schedules[name]
 
     @classmethod
     def paper(cls) -> TrainConfig:
@@ -177,10 +193,20 @@ class FSFNetConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self) -> None:
+        for part, kind in _PART_TYPES.items():
+            if not isinstance(getattr(self, part), kind):
+                raise InputError(f"{part} must be a {kind.__name__}, got {getattr(self, part)!r}")
         if self.data.future > min(self.fusion.horizons, self.planning.horizons):
             raise InputError("data.future must not exceed fusion.horizons and planning.horizons")
         if self.data.history > self.planning.max_history:
             raise InputError("data.history must not exceed planning.max_history")
+
+    def check(self) -> None:
+        """Validate again, every part included: a config whose fields were assigned after
+        it was made (the dataclasses are not frozen) is checked where it is used."""
+        for part in _PART_TYPES:
+            getattr(self, part).__post_init__()
+        self.__post_init__()
 
     @classmethod
     def preset(cls, name: str) -> FSFNetConfig:
@@ -195,7 +221,15 @@ class FSFNetConfig:
     def from_dict(cls, data: dict[str, Any]) -> FSFNetConfig:
         """The config of :meth:`to_dict` (also of a checkpoint written before the derived
         sizes left the parts and the stage schedules became one dataclass each)."""
-        return _from_dict(cls, _upgrade(data), "config")
+        upgraded, derived = _upgrade(data)
+        cfg: FSFNetConfig = _from_dict(cls, upgraded, "config")
+        for key, value in derived.items():
+            if value != _derived_value(cfg, key):
+                raise InputError(
+                    f"{key} = {value!r} disagrees with {_DERIVED[key]} "
+                    f"({_derived_value(cfg, key)!r}), which it now follows"
+                )
+        return cfg
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -256,15 +290,17 @@ _OLD_TRAIN_KEYS: dict[str, str] = {
 }
 
 
-def _upgrade(data: Any) -> Any:
-    """An older config dict in today's layout (a copy; anything else is left as it is)."""
+def _upgrade(data: Any) -> tuple[Any, dict[str, Any]]:
+    """An older config dict in today's layout (a copy; anything else is left as it is) and
+    the derived sizes it stored, which must agree with their sources."""
     if not isinstance(data, dict):
-        return data
+        return data, {}
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    derived: dict[str, Any] = {}
     for key in _DERIVED:
         part, name = key.split(".")
-        if isinstance(data.get(part), dict):
-            data[part].pop(name, None)
+        if isinstance(data.get(part), dict) and name in data[part]:
+            derived[key] = data[part].pop(name)
     train = data.get("train")
     if isinstance(train, dict):
         for old, new in _OLD_TRAIN_KEYS.items():
@@ -274,8 +310,23 @@ def _upgrade(data: Any) -> Any:
                 value = train.pop(name)
                 schedule = train.setdefault(stage, {})
                 if isinstance(schedule, dict):
+                    if field_name in schedule:
+                        raise InputError(f"config gives both {old} and {new}: keep {new}")
                     train[stage] = {**schedule, field_name: value}
-    return data
+    return data, derived
+
+
+def _derived_value(cfg: FSFNetConfig, key: str) -> Any:
+    """Today's value of a size that older configs stored in the parts."""
+    return {
+        "tokenizer.height": cfg.data.grid[2],
+        "fusion.heights": cfg.data.grid[2],
+        "predictor.history": cfg.data.history,
+        "predictor.future": cfg.data.future,
+        "predictor.num_codes": cfg.tokenizer.num_codes,
+        "predictor.code_dim": cfg.tokenizer.code_dim,
+        "planning.feature_dim": cfg.fusion.channels[0],
+    }[key]
 
 
 _PART_TYPES: dict[str, Any] = {
@@ -302,7 +353,12 @@ def _from_dict(cls: type, data: Any, where: str) -> Any:
             values[name] = _from_dict(type(default), value, f"{where}.{name}")
         else:
             values[name] = _checked(value, default, f"{where}.{name}")
-    return cls(**values)
+    try:
+        return cls(**values)
+    except InputError as err:  # a stage's schedule learns its name here
+        if _SOME_STAGE not in str(err):
+            raise
+        raise InputError(str(err).replace(_SOME_STAGE, where.removeprefix("config."))) from err
 
 
 def _default_of(f: dataclasses.Field[Any]) -> Any:

@@ -159,28 +159,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_earlier_run(out: Path, overwrite: bool) -> None:
-    """Refuse to replace an earlier demo's model or results unless ``overwrite`` (the guard of
-    ``fsfnet train``, over the demo's stage folders); with it, clear the pictures (the stage
-    folders are emptied by the training, the results rewritten)."""
+    """Refuse to replace an earlier demo's model or results unless ``overwrite``; with it,
+    clear the pictures (the stage folders are emptied by the training, results rewritten)."""
     from fsfnet.errors import InputError
-    from fsfnet.train.stages import StageRun, check_stage_folders
+    from fsfnet.train.runner import StageRun, earlier_run
 
-    runs = [StageRun(out / "data", out / "train", overwrite=overwrite)]
-    runs += [
-        StageRun(out / "data", out / "train" / name, ("fusion",), overwrite=overwrite)
-        for name in ABLATIONS
-    ]
-    results = out / "results.json"
-    try:
-        for run in runs:
-            check_stage_folders(run)
-        if results.is_file() and not overwrite:
-            raise InputError(f"{results} exists")
-    except InputError as err:
+    runs = [StageRun(out / "data", out / "train")]
+    runs += [StageRun(out / "data", out / "train" / name, ("fusion",)) for name in ABLATIONS]
+    earlier = [p for p in (out / "results.json",) if p.is_file()]
+    earlier += [path for run in runs for path in earlier_run(run)]
+    if not earlier:
+        return
+    if not overwrite:
         raise InputError(
-            f"{out} holds an earlier demo's model and results ({err}): --overwrite replaces "
-            "them (its synthetic data is reused when it matches), or pick another --out"
-        ) from err
+            f"{out} holds an earlier demo's model and results ({earlier[0]}): --overwrite "
+            "replaces them (its synthetic data is reused when it matches), or pick another --out"
+        )
     pictures = out / "pictures"
     if pictures.is_dir():
         for picture in pictures.glob("*.png"):
@@ -251,7 +245,7 @@ def _train(
     overwrite: bool,
 ) -> dict[str, FitResult]:
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.runner import StageRun, run_stages
 
     train_s = _train_seconds(left_s, budget_s)
     limits = {stage: share * train_s for stage, share in STAGE_SHARES.items()}
@@ -282,7 +276,7 @@ def _train_variant(
     import dataclasses
 
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.runner import StageRun, run_stages
 
     variant = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, **fusion_changes))
     run = StageRun(

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from fsfnet.arrays import host
 from fsfnet.errors import InputError
 
 if TYPE_CHECKING:
@@ -125,8 +126,9 @@ class ModelMethod:
         self.ego_motion = ego_motion
 
     def predict(self, batch: dict[str, Any]) -> Prediction:
-        history = history_of(batch)
-        motion = future_ego_motion(batch, history.shape[1]) if self.ego_motion else None
+        history = np.asarray(host(batch["history"]))  # any integer labels; forecast checks
+        steps = self.model.cfg.data.history
+        motion = future_ego_motion(batch, steps) if self.ego_motion else None
         past = None
         if self.name == "fsfnet" and "history_traj" in batch:
             past = np.asarray(batch["history_traj"], dtype=np.float32)

@@ -106,6 +106,10 @@ def check_layout(payload: Any) -> None:
     missing = [key for key in REQUIRED if key not in payload]
     if missing:
         raise CheckpointError(f"the checkpoint lacks {missing}")
+    if not isinstance(payload["model"], dict):
+        raise CheckpointError(
+            f"the checkpoint's model is not a state dict ({type(payload['model']).__name__})"
+        )
 
 
 def load_weights(model: nn.Module, payload: dict[str, Any], where: str | Path = "") -> None:

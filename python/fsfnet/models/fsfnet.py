@@ -55,6 +55,9 @@ class FSFNet(nn.Module):
 
     def __init__(self, cfg: FSFNetConfig) -> None:
         super().__init__()
+        if not isinstance(cfg, FSFNetConfig):
+            raise InputError(f"FSFNet needs an FSFNetConfig, got {type(cfg).__name__}")
+        cfg.check()
         self.cfg = cfg
         history, future, (_, _, height) = cfg.data.history, cfg.data.future, cfg.data.grid
         self.vq = VQMamba(

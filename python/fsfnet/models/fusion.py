@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsfnet.errors import InputError
-from fsfnet.labels import GRID_SHAPE, NUM_LABELS
+from fsfnet.labels import NUM_LABELS
 from fsfnet.losses import lovasz_softmax
 
 
@@ -180,7 +180,7 @@ class UNet2D(nn.Module):
 class QualityFusion(nn.Module):
     """Quality Fusion of a BEV-flow forecast and a VQ-Mamba forecast (see the module doc)."""
 
-    def __init__(self, cfg: FusionConfig, heights: int = GRID_SHAPE[2]) -> None:
+    def __init__(self, cfg: FusionConfig, heights: int) -> None:
         super().__init__()
         self.cfg = cfg
         self.heights = heights  # Z of the grid; heights are folded into the U-Net's channels

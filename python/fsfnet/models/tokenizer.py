@@ -27,7 +27,6 @@ from torch import Tensor, nn
 
 from fsfnet.errors import InputError
 from fsfnet.labels import (
-    GRID_SHAPE,
     NUM_LABELS,
     OCC3D_FREE_FRACTION,
     OCC3D_OCCUPIED_FRACTION,
@@ -126,7 +125,7 @@ class TokenizerConfig:
 class Tokenizer(nn.Module):
     """Frames ``(b, t, x, y, z)`` int64 <-> codes ``(b, t, h, w)``; see the module docstring."""
 
-    def __init__(self, cfg: TokenizerConfig, height: int = GRID_SHAPE[2]) -> None:
+    def __init__(self, cfg: TokenizerConfig, height: int) -> None:
         super().__init__()
         self.cfg = cfg
         self.height = height  # Z of the grid; folded into channels

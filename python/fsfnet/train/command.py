@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from fsfnet.config import STAGES
     from fsfnet.errors import InputError
     from fsfnet.train.distributed import init_distributed
-    from fsfnet.train.stages import StageRun, run_stages
+    from fsfnet.train.runner import StageRun, run_stages
 
     if not args.data.is_dir():
         raise InputError(f"--data must be a dataset folder, {args.data} is not a folder")

@@ -247,7 +247,7 @@ type HomographyAndMask<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<bo
 /// RANSAC homography on given correspondences; `(H, inlier_mask)`.
 #[pyfunction]
 #[pyo3(
-    signature = (src_pts, dst_pts, ransac_threshold=Scalar::Is(3.0), max_iters=Scalar::Is(2000), confidence=0.995, seed=Scalar::Is(0), refine=true),
+    signature = (src_pts, dst_pts, ransac_threshold=Scalar::Is(3.0), max_iters=Scalar::Is(2000), confidence=Scalar::Is(0.995), seed=Scalar::Is(0), refine=true),
     text_signature = "(src_pts, dst_pts, ransac_threshold=3.0, max_iters=2000, confidence=0.995, seed=0, refine=True)"
 )]
 #[allow(clippy::too_many_arguments)]
@@ -257,7 +257,7 @@ fn find_homography<'py>(
     dst_pts: &Bound<'py, PyAny>,
     ransac_threshold: Scalar<f64>,
     max_iters: Scalar<usize>,
-    confidence: f64,
+    confidence: Scalar<f64>,
     seed: Scalar<u64>,
     refine: bool,
 ) -> PyResult<HomographyAndMask<'py>> {
@@ -269,7 +269,7 @@ fn find_homography<'py>(
     let params = RansacParams {
         threshold: ransac_threshold.get("ransac_threshold", "a finite number > 0")?,
         max_iters: max_iters.get("max_iters", "an integer >= 1")?,
-        confidence,
+        confidence: confidence.get("confidence", "a number")?,
         seed: seed.get("seed", "an integer >= 0")?,
         refine_iters: if refine { 10 } else { 0 },
     };
