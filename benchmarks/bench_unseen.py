@@ -1,7 +1,9 @@
 """A trained model on driving worlds it never saw: does FSF-Net stay near its BEV-flow input?
 
 Writes synthetic worlds with other generator settings and seeds than the demo's (denser
-traffic on hillier, rougher ground; sparse traffic with little label noise), evaluates the
+traffic on hillier, rougher ground; sparse traffic with little label noise; classes swapped)
+and builds a street world by hand (``fsfnet.testing.street_sequences``: no generator, no
+noise, other layout and speeds), evaluates the
 baselines and the learned methods of a checkpoint on them and on the demo's own test scenes,
 and splits each score into the band entering the grid (columns the BEV-flow warp of the
 last frame did not see: it forecasts free space there) and the rest. Nothing here picks a
@@ -27,6 +29,7 @@ from fsfnet.evaluate.command import checkpoint_data_config
 from fsfnet.evaluate.methods import Method, Renamed, build_method, display_name
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.ego_align import align_history
+from fsfnet.testing import street_sequences
 
 # Generator settings of the unseen worlds (the demo's world is the generator's default).
 WORLDS: dict[str, dict[str, Any]] = {
@@ -74,8 +77,13 @@ def main() -> None:
             if relabel:
                 swap_labels(folder, relabel)
         splits[f"unseen: {name}"] = (folder, "val")
-    for title, (data, split) in splits.items():
-        windows = OccWindows(data, split, 4, 4, grid=grid)  # type: ignore[arg-type]
+    worlds: dict[str, Any] = {
+        title: OccWindows(data, split, 4, 4, grid=grid)  # type: ignore[arg-type]
+        for title, (data, split) in splits.items()
+    }
+    street = [s for seed in range(args.scenes) for s in street_sequences(grid, args.frames, seed)]
+    worlds["unseen: a street built by hand"] = [{"history": h, "future": f} for h, f in street]
+    for title, windows in worlds.items():
         started = time.perf_counter()
         tables = score(windows, methods)
         seconds = time.perf_counter() - started
@@ -95,7 +103,7 @@ def swap_labels(folder: Path, mapping: dict[int, int]) -> None:
         np.savez_compressed(path, **arrays)
 
 
-def score(windows: OccWindows, methods: list[Method]) -> dict[str, dict[str, OccupancyMetrics]]:
+def score(windows: Any, methods: list[Method]) -> dict[str, dict[str, OccupancyMetrics]]:
     """Per method: OccWorld-protocol metrics on all voxels, on the entering band, on the rest
     (the two parts under the occ3d protocol's mask, so empty classes are skipped)."""
     tables = {

@@ -45,7 +45,8 @@ def test_demo_writes_table_results_and_pictures(
     assert "fsfnet" in results["planning"]
 
     assert (out / "results.csv").stat().st_size > 0
-    assert list((out / "pictures").glob("*.png"))
+    assert list((out / "pictures").glob("*_bev.png"))
+    assert list((out / "pictures").glob("*_sources.png"))  # where each source was used
     for stage in ("tokenizer", "predictor", "fusion"):
         assert (out / "train" / stage / "best.pt").is_file()
     assert (out / "train" / "metrics.jsonl").is_file()

@@ -19,6 +19,10 @@ C = 18
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
+# The tiny sizes with the paper's inputs (no trust maps), as most tests here feed the fusion.
+PAPER_INPUTS = dataclasses.replace(FusionConfig.tiny(), quality_inputs=False, trust_floor=0.0)
+
+
 def _inputs(
     b: int = 2, f: int = 2, x: int = 12, y: int = 10, z: int = 16, seed: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -31,7 +35,7 @@ def _inputs(
 
 def test_shapes_and_loss_terms() -> None:
     torch.manual_seed(0)
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     bev, probs, target = _inputs()
     out, losses = fusion(bev, probs, target)
     assert out.logits.shape == (2, 2, C, 12, 10, 16)
@@ -48,7 +52,7 @@ def test_shapes_and_loss_terms() -> None:
 def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
     # The U-Net's head starts at zero, so the logits are skip_scale * F_p with
     # w = sigmoid(gate_init) everywhere.
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     bev, probs, _ = _inputs(b=1, f=1, seed=1)
     out, _ = fusion(bev, probs)
     vq = probs.argmax(dim=2)
@@ -60,7 +64,7 @@ def test_untrained_fusion_is_the_gated_coarse_fusion() -> None:
 
 def test_untrained_fusion_forecasts_the_bev_flow_labels() -> None:
     # The gate starts towards the BEV flow: before training, FSF-Net is BEV-Flow exactly.
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     bev, probs, _ = _inputs(b=2, f=3, seed=4)
     assert bool((bev != probs.argmax(dim=2)).float().mean() > 0.5)  # they mostly disagree
     assert torch.equal(fusion(bev, probs)[0].logits.argmax(dim=2), bev)
@@ -68,7 +72,7 @@ def test_untrained_fusion_forecasts_the_bev_flow_labels() -> None:
 
 def test_every_parameter_gets_a_gradient() -> None:
     torch.manual_seed(0)
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     torch.nn.init.normal_(fusion.head.weight, std=0.1)  # open the U-Net path
     for param in (fusion.gate_pair, fusion.gate_confidence, fusion.rank_log_weight):
         torch.nn.init.normal_(param, std=0.5)
@@ -85,7 +89,7 @@ def test_every_parameter_gets_a_gradient() -> None:
 
 
 def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():
         for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
             param.normal_(std=30.0)
@@ -104,7 +108,7 @@ def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
         assert float(w.max()) <= 1.0
         assert float(w.min()) < 0.01 and float(w.max()) > 0.99  # it can open and close
     # A pair (BEV 4, VQ 11) with a strongly positive gate on both classes picks VQ's label.
-    pair_fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    pair_fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():
         pair_fusion.gate_pair[4, 11] = 20.0
     bev_one = torch.full((1, 1, 2, 2, 16), 4)
@@ -117,7 +121,7 @@ def test_coarse_fusion_matches_a_per_voxel_loop() -> None:
     # With the U-Net's head at zero the logits are skip_scale * F_p^T (Eq. 8-10); rebuild
     # them voxel by voxel from the parameters with plain NumPy.
     torch.manual_seed(6)
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():
         for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
             param.normal_()
@@ -159,7 +163,7 @@ def test_class_weight_ranks_hand_computed() -> None:
     expected.update({c: 4 + i for i, c in enumerate(absent)})
     assert ranks == [expected[c] for c in range(C)]
 
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():
         fusion.rank_log_weight.copy_(torch.arange(C) * 0.1)
     alpha = fusion.class_weights(labels.reshape(1, 3, 4, 1))[0]
@@ -190,7 +194,7 @@ def test_fusion_learns_to_pick_the_right_input() -> None:
     confidence = torch.where(confident, 0.9, 0.3)[:, :, None]
     probs = F.one_hot(vq, C).permute(0, 1, 5, 2, 3, 4) * confidence + (1 - confidence) / C
     target = torch.where(confident, vq, bev)
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     optimizer = torch.optim.Adam(fusion.parameters(), lr=0.1)
     for _ in range(15):
         optimizer.zero_grad()
@@ -207,7 +211,7 @@ def test_fusion_learns_to_pick_the_right_input() -> None:
 
 
 def test_bad_inputs_are_refused() -> None:
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
     bev, probs, target = _inputs(b=1, f=1, x=4, y=4)
     with pytest.raises(InputError, match="vq_probs"):
         fusion(bev, probs[:, :, :17])
@@ -225,8 +229,8 @@ def test_bad_inputs_are_refused() -> None:
 
 def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
     torch.manual_seed(3)
-    fusion = QualityFusion(FusionConfig.tiny(), heights=16)
-    fusion.cfg = dataclasses.replace(FusionConfig.tiny(), vq_input=False)
+    fusion = QualityFusion(PAPER_INPUTS, heights=16)
+    fusion.cfg = dataclasses.replace(PAPER_INPUTS, vq_input=False)
     with torch.no_grad():
         torch.nn.init.normal_(fusion.head.weight, std=0.1)  # a trained-looking head
     bev, probs, _ = _inputs()
@@ -235,13 +239,13 @@ def test_no_vq_ablation_reads_nothing_of_the_vq_forecast() -> None:
         a = fusion(bev, probs)[0].logits
         b = fusion(bev, other)[0].logits
     torch.testing.assert_close(a, b)
-    fusion.cfg = FusionConfig.tiny()  # with VQ-Mamba's input, the same weights differ
+    fusion.cfg = PAPER_INPUTS  # with VQ-Mamba's input, the same weights differ
     with torch.no_grad():
         assert not torch.allclose(fusion(bev, probs)[0].logits, fusion(bev, other)[0].logits)
 
 
 def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
-    cfg = dataclasses.replace(FusionConfig.tiny(), quality_inputs=True)
+    cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True)
     fusion = QualityFusion(cfg, heights=16)
     bev, probs, _ = _inputs(b=1, f=2, seed=4)
     low, high = torch.zeros(1, 2, 2, 12, 10), torch.ones(1, 2, 2, 12, 10)
@@ -260,4 +264,26 @@ def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
     with pytest.raises(InputError, match="needs quality maps"):
         fusion(bev, probs)
     with pytest.raises(InputError, match="quality_inputs is off"):
-        QualityFusion(FusionConfig.tiny(), heights=16)(bev, probs, quality=low)
+        QualityFusion(PAPER_INPUTS, heights=16)(bev, probs, quality=low)
+
+
+def test_an_untrusted_frame_keeps_bev_flow_where_it_saw_inside_the_grid() -> None:
+    cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True, trust_floor=0.9)
+    fusion = QualityFusion(cfg, heights=16).eval()
+    bev_one = torch.full((1, 2, 12, 10, 16), 4)  # BEV says car, VQ says road, confidently
+    probs_one = F.one_hot(torch.full((1, 2, 12, 10, 16), 11), C).permute(0, 1, 5, 2, 3, 4)
+    with torch.no_grad():
+        fusion.gate_pair[4, 11] = 20.0  # the gate trusts VQ-Mamba for this pair
+    quality = torch.ones(1, 2, 2, 12, 10)
+    quality[:, :, 0, :, :3] = 0.0  # the band entering the grid: three columns of y
+    quality[:, 1, 1] = 0.8  # frame 1: the tokenizer reconstructs 0.8 of the covered columns
+    with torch.no_grad():
+        labels = fusion(bev_one, probs_one.float(), quality=quality)[0].logits.argmax(dim=2)
+    assert bool((labels[:, 0] == 11).all())  # frame 0 trusted: the gate's choice
+    assert bool((labels[:, 1, :, 3:] == 4).all())  # frame 1, covered: BEV flow's label
+    assert bool((labels[:, 1, :, :3] == 11).all())  # frame 1, band: still the fusion's
+    with torch.no_grad():  # training sees every window as it is
+        trained = fusion.train()(bev_one, probs_one.float(), quality=quality)[0].logits
+    assert bool((trained.argmax(dim=2) == 11).all())
+    with pytest.raises(InputError, match=r"trust_floor needs fusion\.quality_inputs"):
+        dataclasses.replace(PAPER_INPUTS, trust_floor=0.5)

@@ -338,13 +338,66 @@ def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset
         inputs = stage.inputs(batch)
         with torch.no_grad():
             expected = model.vq_forecast(batch["history"].long())
-        # the stage's softmax runs over contiguous class rows: equal up to summation order
-        torch.testing.assert_close(inputs["vq_probs"], expected, rtol=1e-6, atol=1e-7)
+        assert torch.equal(inputs["vq_probs"], expected)  # the model's own decoding
         bev = bevflow.forecast(batch["history"].numpy(), steps=4)
         np.testing.assert_array_equal(inputs["bev_labels"].numpy(), bev)
         assert torch.equal(inputs["target"], batch["future"].long())
     assert not any(p.requires_grad for p in model.tokenizer.parameters())
     assert all(p.requires_grad for p in stage.module.parameters())
+
+
+def test_low_trust_worlds_relabel_and_move_by_hand() -> None:
+    from fsfnet.labels import FREE
+    from fsfnet.train.stages import LowTrustWorld, low_trust_world
+
+    world = low_trust_world(("scene-0001", 3))
+    assert torch.equal(world.relabel, low_trust_world(("scene-0001", 3)).relabel)  # fixed
+    assert world.shift == low_trust_world(("scene-0001", 3)).shift
+    assert sorted(world.relabel.tolist()) == list(range(18)) and int(world.relabel[FREE]) == FREE
+    worlds = [low_trust_world(("scene-0001", t)) for t in range(40)]
+    assert all(int((w.relabel != torch.arange(18)).sum()) in (0, 2, 4, 6) for w in worlds)
+    assert {w.shift for w in worlds} == {-2, -1, 0, 1, 2}
+    assert all(w.shift or bool((w.relabel != torch.arange(18)).any()) for w in worlds)
+    column = torch.tensor([11, 11, 4, 4, FREE, FREE])  # ground, a car, free above
+    relabel = torch.arange(18)
+    relabel[4], relabel[7] = 7, 4  # car <-> pedestrian
+    assert LowTrustWorld(relabel, -1).apply(column).tolist() == [11, 7, 7, FREE, FREE, FREE]
+    assert LowTrustWorld(relabel, 2).apply(column).tolist() == [11, 11, 11, 11, 7, 7]
+    assert LowTrustWorld(relabel, 0).apply(column[None])[0].tolist() == [11, 11, 7, 7, FREE, FREE]
+
+
+def test_low_trust_windows_disguise_what_the_fusion_reads(trained: Path, dataset: Path) -> None:
+    from fsfnet.data.loader import collate
+    from fsfnet.train.stages import FusionStage, low_trust_world
+
+    model = FSFNet.load(trained / "predictor" / "best.pt", "cpu")
+    windows = OccWindows(dataset, "train", grid=GRID)
+    batch = collate([windows[0], windows[1]])
+    history, future = batch["history"].long(), batch["future"].long()
+    keys = zip(batch["scene"], batch["start"].tolist(), strict=True)
+    worlds = [low_trust_world((scene, start)) for scene, start in keys]
+    disguised = torch.stack([worlds[i].apply(history[i]) for i in range(2)])
+    with torch.no_grad():
+        expected, clean = model.vq_forecast(disguised), model.vq_forecast(history)
+    true_bev = torch.from_numpy(model.bev_forecast(batch["history"].numpy())).long()
+    stage = FusionStage(model, torch.device("cpu"))
+    assert stage.low_trust_share == 0.25  # the tiny preset's; the paper's is off
+    assert FSFNetConfig.preset("paper").train.low_trust_share == 0.0
+    stage.low_trust_share = 1.0
+    for _ in range(2):  # computed, then from the per-window caches
+        inputs = stage.inputs(batch)  # "world": everything the fusion reads is disguised
+        assert torch.equal(inputs["vq_probs"], expected)
+        bev = model.bev_forecast(disguised.to(torch.uint8).numpy())
+        assert torch.equal(inputs["bev_labels"], torch.from_numpy(bev).long())
+        assert torch.equal(
+            inputs["target"], torch.stack([worlds[i].apply(future[i]) for i in (0, 1)])
+        )
+    assert not torch.equal(expected, clean)
+    stage.relabel_world = False  # "vq": only VQ-Mamba's input, the BEV flow and target true
+    inputs = stage.inputs(batch)
+    assert torch.equal(inputs["vq_probs"], expected)
+    assert torch.equal(inputs["bev_labels"], true_bev) and torch.equal(inputs["target"], future)
+    assert torch.equal(stage._inputs(batch, low_trust=False)["vq_probs"], clean)  # validation
 
 
 def test_fusion_with_trust_maps_trains_and_reads_what_inference_computes(

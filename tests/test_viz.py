@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from fsfnet.labels import FREE, PALETTE
-from fsfnet.viz import bev_image, class_legend, draw_forecast, draw_voxels, voxel_faces
+from fsfnet.viz import (
+    SOURCES,
+    bev_image,
+    class_legend,
+    draw_forecast,
+    draw_sources,
+    draw_voxels,
+    source_map,
+    voxel_faces,
+)
 
 
 def _frame() -> np.ndarray:
@@ -44,6 +53,29 @@ def test_legend_lists_present_classes_only() -> None:
     volume[0, 0, 0] = 11
     volume[1, 1, 1] = 4
     assert [p.get_label() for p in class_legend([volume])] == ["car", "driveable_surface"]
+
+
+def test_source_map_names_where_each_fused_label_comes_from(tmp_path: Path) -> None:
+    bev, vq, fused = _frame(), _frame(), _frame()  # (6, 5, 3), all free
+    bev[0, 0, 0] = vq[0, 0, 0] = fused[0, 0, 0] = 11  # all three agree
+    bev[1, 1, 0], vq[1, 1, 0], fused[1, 1, 0] = 11, 13, 11  # kept BEV flow's label
+    bev[2, 2, 0], vq[2, 2, 0], fused[2, 2, 0] = 11, 13, 13  # took VQ-Mamba's
+    bev[3, 3, 0], vq[3, 3, 0], fused[3, 3, 0] = 11, 13, 14  # neither: the U-Net's own
+    vq[4, 4, 1] = fused[4, 4, 1] = 4  # a car only VQ-Mamba saw, kept
+    names = [n for n, _ in SOURCES]
+    got = source_map(bev, vq, fused)
+    assert [names[got[i, i]] for i in range(5)] == [
+        "both inputs agree",
+        "from BEV flow",
+        "from VQ-Mamba",
+        "the fusion's own",
+        "from VQ-Mamba",
+    ]
+    assert names[got[5, 0]] == "free in all three"
+    truth = np.stack([fused, bev])
+    path = draw_sources(np.stack([bev] * 2), np.stack([vq] * 2), np.stack([fused] * 2), truth,
+                        tmp_path / "s.png")  # fmt: skip
+    assert matplotlib.image.imread(path)[..., :3].std() > 0.05
 
 
 def test_pictures_are_written(tmp_path: Path) -> None:

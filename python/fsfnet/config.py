@@ -120,6 +120,16 @@ class TrainConfig:
     # True: the planning loss does not reach the fusion network through the shared features,
     # so the trajectory cannot trade occupancy quality for itself (the head still reads them).
     planning_detach: bool = True
+    # Beyond the paper: the share of the fusion's training windows, drawn anew at each visit,
+    # that are low-trust windows, their world disguised (fixed per window: 0-3 pairs of
+    # classes swapped, the world moved -2..2 voxel levels up or down) in what VQ-Mamba reads,
+    # and with low_trust_relabel="world" also in the BEV-flow input and the target. The BEV
+    # flow, which reads heights only, stays right there; VQ-Mamba, which never saw such a
+    # world, codes and forecasts it badly. The fusion learns to fall back to BEV flow where
+    # its trust maps (fusion.quality_inputs) say VQ-Mamba fails, and ("world") to keep the
+    # input's labels and heights rather than what a town usually looks like. 0: off (paper).
+    low_trust_share: float = 0.0
+    low_trust_relabel: str = "world"  # "world" or "vq" (VQ-Mamba's input only)
     val_every: int = 1  # validate (and keep a checkpoint) every N epochs
     # epoch-NNN.pt files kept per stage, the newest (0: every one); best.pt and last.pt stay.
     # A paper-preset checkpoint is tens of MB and a stage has up to 200 epochs.
@@ -148,6 +158,12 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise InputError(f"train.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.low_trust_relabel not in ("world", "vq"):
+            raise InputError(
+                f"train.low_trust_relabel must be 'world' or 'vq', got {self.low_trust_relabel!r}"
+            )
+        if not 0 <= self.low_trust_share <= 1:
+            raise InputError(f"train.low_trust_share must be in [0, 1], got {self.low_trust_share}")
         if not 0 <= self.seed < 2**63:
             raise InputError(f"train.seed must be in [0, 2**63), got {self.seed!r}")
         if self.schedule not in SCHEDULES:
@@ -180,6 +196,7 @@ class TrainConfig:
             workers=0,  # loading a small grid is cheaper than a worker process on 2 cores
             val_batches=8,
             log_every=5,
+            low_trust_share=0.25,
         )
 
 

@@ -6,10 +6,13 @@ constant speed and turn rate, one frame every :data:`~fsfnet.labels.FRAME_INTERV
 frame is rendered from the ego pose of its time, so the true grid homography between
 consecutive frames is known exactly: :func:`drive` returns both.
 
+A *street world* (:func:`street_sequences`), built by hand unlike the synthetic generator,
+for the per-object motion and the unseen-world benchmarks.
+
 Like :mod:`numpy.testing`, this module serves the tests (``tests/test_bevflow.py``) and the
-benchmarks (``benchmarks/bench_bevflow.py``), not the model; a seed always gives the same
-scene. :data:`BOX_WORLD` (static boxes) is the tests' world, :data:`TRAFFIC` (fewer static
-boxes, moving cars) the benchmark's.
+benchmarks (``benchmarks/bench_bevflow.py``, ``bench_instances.py``, ``bench_unseen.py``),
+not the model; a seed always gives the same scene. :data:`BOX_WORLD` (static boxes) is the
+tests' world, :data:`TRAFFIC` (fewer static boxes, moving cars) the benchmark's.
 
     from fsfnet.testing import TRAFFIC, drive
 
@@ -25,10 +28,11 @@ import numpy as np
 from fsfnet.geometry import homography_from_motion, yaw_pose
 from fsfnet.labels import FRAME_INTERVAL_S, FREE, GRID_SHAPE, VOXEL_SIZE
 
-__all__ = ["BOX_WORLD", "TRAFFIC", "World", "drive", "random_boxes", "render"]
+__all__ = ["BOX_WORLD", "TRAFFIC", "World", "drive", "random_boxes", "render", "street_sequences"]
 
 GROUND = 11  # driveable surface
 CAR = 4
+ROAD, SIDEWALK, BUILDING, PEDESTRIAN, TRUCK = 11, 13, 15, 7, 10
 
 
 @dataclass(frozen=True)
@@ -193,3 +197,89 @@ def drive(
     truth = np.array([homography_from_motion(r, shape, voxel_size) for r in rel], np.float64)
     views = np.stack([render(boxes, p, shape, dt * t, voxel_size) for t, p in enumerate(e)])
     return views, truth.reshape(-1, 3, 3)
+
+
+def _street_box(
+    vol: np.ndarray,
+    centre: np.ndarray,
+    size: tuple[float, float],
+    yaw: float,
+    label: int,
+    height: int,
+) -> None:
+    """Rasterise a box (metres, ego frame of this frame) into ``vol`` (levels 1..height)."""
+    x, y = vol.shape[:2]
+    half = max(size) / 2 + 1
+    lo = ((centre - half) / VOXEL_SIZE + np.array([x, y]) / 2).astype(int)
+    hi = ((centre + half) / VOXEL_SIZE + np.array([x, y]) / 2).astype(int) + 1
+    lo, hi = np.clip(lo, 0, [x, y]), np.clip(hi, 0, [x, y])
+    if (hi <= lo).any():
+        return
+    i, j = np.mgrid[lo[0] : hi[0], lo[1] : hi[1]]
+    px = (i + 0.5 - x / 2) * VOXEL_SIZE - centre[0]
+    py = (j + 0.5 - y / 2) * VOXEL_SIZE - centre[1]
+    c, s = np.cos(yaw), np.sin(yaw)
+    inside = (np.abs(c * px + s * py) <= size[0] / 2) & (np.abs(-s * px + c * py) <= size[1] / 2)
+    vol[i[inside], j[inside], 1 : 1 + height] = label
+
+
+def street_sequences(
+    grid: tuple[int, int, int], frames: int, seed: int
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every (4-frame history, 4-frame future) of a street world built by hand, unlike the
+    synthetic generator: a straight road and a crossing street between sidewalks and
+    buildings, the ego driving at 5 m/s, cars at 2 to 16 m/s, a car turning at a constant
+    rate, crossing traffic, pedestrians crossing, a platoon of cars bumper to bumper and a van
+    parked against a building; no label noise. ``frames`` frames, uint8 ``(4, X, Y, Z)``
+    each."""
+    rng = np.random.default_rng(seed)
+    x, y, _ = grid
+    span = x * VOXEL_SIZE / 2
+    ego_speed, dt = 5.0, 0.5
+    # agents: (label, start xy in world metres, velocity xy m/s, yaw rate rad/s, size)
+    agents: list[tuple[int, list[float], list[float], float, tuple[float, float]]] = []
+    for k in range(6):  # traffic along the road, both directions, 2..16 m/s
+        direction = 1 if k % 2 == 0 else -1
+        start = [rng.uniform(-span, span), -1.8 * direction]
+        velocity = [direction * rng.uniform(2, 16), 0.0]
+        agents.append((CAR, start, velocity, 0.0, (4.4, 1.9)))
+    for k in range(3):  # crossing traffic on the side street
+        start = [12.0 + 3.0 * k, rng.uniform(-span, span)]
+        velocity = [0.0, rng.choice([-1, 1]) * rng.uniform(4, 10)]
+        agents.append((CAR, start, velocity, 0.0, (1.9, 4.4)))
+    agents.append((CAR, [-6.0, 6.0], [6.0, 0.0], 0.6, (4.4, 1.9)))  # turning into the side street
+    for _ in range(4):  # pedestrians crossing the road
+        start = [rng.uniform(-span, span), rng.choice([-7.0, 7.0])]
+        velocity = [0.0, rng.choice([-1, 1]) * rng.uniform(0.8, 1.8)]
+        agents.append((PEDESTRIAN, start, velocity, 0.0, (0.6, 0.6)))
+    platoon_x = rng.uniform(-span, 0)
+    for k in range(3):  # a platoon bumper to bumper (touching), 8 m/s
+        agents.append((CAR, [platoon_x + 4.5 * k, 1.8], [8.0, 0.0], 0.0, (4.5, 1.9)))
+    agents.append((TRUCK, [-10.0, -9.2], [0.0, 0.0], 0.0, (6.0, 2.2)))  # parked at a building
+
+    sequence = []
+    for t in range(frames):
+        ego = np.array([ego_speed * dt * t, 0.0])
+        vol = np.full(grid, FREE, np.uint8)
+        rows = (np.arange(x) + 0.5 - x / 2) * VOXEL_SIZE + ego[0]  # world x of each row
+        cols = (np.arange(y) + 0.5 - y / 2) * VOXEL_SIZE  # world y of each column
+        road = (np.abs(cols)[None, :] < 3.6) | (np.abs(rows[:, None] - 15.0) < 3.6)
+        vol[..., 0] = np.where(road, ROAD, SIDEWALK)
+        building = (np.abs(cols)[None, :] > 10.0) & (np.abs(rows[:, None] - 15.0) > 8.0)
+        vol[building, 1:6] = BUILDING
+        for label, start, velocity, yaw_rate, size in agents:
+            yaw0 = np.arctan2(velocity[1], velocity[0]) if np.any(velocity) else 0.0
+            yaw = yaw0 + yaw_rate * dt * t
+            if yaw_rate:  # a constant turn: along an arc
+                speed = float(np.hypot(velocity[0], velocity[1]))
+                r = speed / yaw_rate
+                pos = np.array(start) + r * np.array(
+                    [np.sin(yaw) - np.sin(yaw0), np.cos(yaw0) - np.cos(yaw)]
+                )
+            else:
+                pos = np.array(start) + np.array(velocity) * dt * t
+            height = 2 if label == PEDESTRIAN else 3
+            _street_box(vol, pos - ego, size, yaw, label, height)
+        sequence.append(vol)
+    frames_ = np.stack(sequence)
+    return [(frames_[t : t + 4], frames_[t + 4 : t + 8]) for t in range(frames - 7)]

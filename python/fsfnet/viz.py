@@ -231,6 +231,72 @@ _FACES: tuple[tuple[tuple[int, int, int], list[tuple[int, int, int]], float], ..
 )
 
 
+# Where FSF-Net's label of a column comes from, as colours of draw_sources.
+SOURCES: tuple[tuple[str, tuple[float, float, float]], ...] = (
+    ("free in all three", BACKGROUND),
+    ("both inputs agree", (0.75, 0.75, 0.75)),
+    ("from BEV flow", (0.12, 0.47, 0.71)),
+    ("from VQ-Mamba", (1.0, 0.5, 0.05)),
+    ("the fusion's own", (0.58, 0.40, 0.74)),
+)
+
+
+def source_map(bev: np.ndarray, vq: np.ndarray, fused: np.ndarray) -> np.ndarray:
+    """Per column of frames ``(X, Y, Z)``: the index into :data:`SOURCES` of where the fused
+    top label comes from (the two inputs' top labels compared with it), int ``(X, Y)``."""
+    top = [bev_labels(_checked_frames(v, "a frame", 3)) for v in (bev, vq, fused)]
+    b, v, f = top
+    out = np.full(f.shape, 4, dtype=np.int64)
+    out[(f == b) & (b != v)] = 2
+    out[(f == v) & (b != v)] = 3
+    out[(f == b) & (b == v)] = 1
+    out[(f == FREE) & (b == FREE) & (v == FREE)] = 0
+    return out
+
+
+def draw_sources(
+    bev: np.ndarray,
+    vq: np.ndarray,
+    fused: np.ndarray,
+    truth: np.ndarray,
+    path: str | Path,
+    voxel_size: float = VOXEL_SIZE,
+    title: str = "",
+) -> Path:
+    """Where FSF-Net took each column's label from (BEV flow, VQ-Mamba, both, or its own
+    U-Net correction) at every future frame, and below where that label is right or wrong
+    against ``truth``; all ``(F, X, Y, Z)``. Writes a PNG and returns its path."""
+    frames = [_checked_frames(v, n) for v, n in ((bev, "bev"), (vq, "vq"), (fused, "fused"))]
+    truth = _checked_frames(truth, "truth")
+    steps = truth.shape[0]
+    colors = np.array([c for _, c in SOURCES])
+    fig, axes = plt.subplots(2, steps, figsize=(2.6 * steps, 6.2), squeeze=False)
+    extent = _extent(truth.shape[1:], voxel_size)
+    for k in range(steps):
+        sources = source_map(frames[0][k], frames[1][k], frames[2][k])
+        axes[0, k].imshow(colors[sources][::-1, ::-1], extent=extent, interpolation="nearest")
+        axes[0, k].set_title(f"source, Next-{k + 1}", fontsize=9)
+        fused_top, true_top = bev_labels(frames[2][k]), bev_labels(truth[k])
+        judged = np.full((*fused_top.shape, 3), BACKGROUND)
+        seen = (fused_top != FREE) | (true_top != FREE)
+        judged[seen & (fused_top == true_top)] = (0.30, 0.69, 0.29)
+        judged[seen & (fused_top != true_top)] = (0.89, 0.10, 0.11)
+        axes[1, k].imshow(judged[::-1, ::-1], extent=extent, interpolation="nearest")
+        axes[1, k].set_title(f"FSF-Net right or wrong, Next-{k + 1}", fontsize=8)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    handles = [Patch(facecolor=c, edgecolor="black", label=n) for n, c in SOURCES]
+    handles += [
+        Patch(facecolor=(0.30, 0.69, 0.29), label="right (top label)"),
+        Patch(facecolor=(0.89, 0.10, 0.11), label="wrong"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle(title or "Where each source was used", fontsize=10)
+    fig.tight_layout(rect=(0, 0.08, 1, 0.96))
+    return _save(fig, path)
+
+
 def voxel_faces(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exposed faces of the non-free voxels of ``(X, Y, Z)``: quads ``(N, 4, 3)`` (voxel
     units) and their shaded RGB colours ``(N, 3)``. Faces between two filled voxels and
@@ -302,8 +368,10 @@ def draw_examples(
     """Pictures of evaluation examples (:class:`fsfnet.evaluate.runner.Example`), given as
     a sequence or as the :class:`~fsfnet.evaluate.runner.Results` that kept them.
 
-    One BEV figure per example and a 3D view (ground truth and each forecast at Next-1)
-    for the first ``voxels`` examples, named ``{scene}_t{start}_bev.png`` / ``_3d.png`` (by
+    One BEV figure per example, where FSF-Net took each label from (``_sources.png``, when
+    the example has BEV-Flow, VQ-Mamba and FSF-Net) and a 3D view (ground truth and each
+    forecast at Next-1) for the first ``voxels`` examples, named ``{scene}_t{start}_bev.png``
+    / ``_sources.png`` / ``_3d.png`` (by
     position, ``sample_{i}``, when a sample does not say where it comes from). Returns the
     written paths.
     """
@@ -335,6 +403,11 @@ def draw_examples(
                 ego_poses=sample.get("ego_poses"),
             )
         )
+        sources = ("bevflow", "vq-mamba", "fsfnet")
+        if all(k in example.labels for k in sources):
+            bev, vq, fused = (example.labels[k] for k in sources)
+            path = out / f"{name}_sources.png"
+            paths.append(draw_sources(bev, vq, fused, sample["future"], path, voxel_size, title))
         if i < voxels:
             frames = {"Ground truth Next-1": sample["future"][0]}
             frames.update({f"{k} Next-1": v[0] for k, v in labels.items()})

@@ -76,10 +76,22 @@ class FusionConfig:
     # "last-pair" is the paper's single homography; "instances" also carries every moving
     # object of a movable class by its own motion; "constant-velocity" the robust ego model.
     bev_motion: str = "last-pair"
+    # Beyond the paper, with quality_inputs: a future frame whose covered columns the
+    # tokenizer reconstructs worse than this on average (trust map 1, the share of a column's
+    # voxels coded and decoded right) is a world VQ-Mamba cannot code, so it cannot forecast
+    # it either: there the fusion keeps BEV flow's label in every covered column (the band
+    # entering the grid, which BEV flow cannot know, stays the fusion's). At inference (eval
+    # mode) only: training sees every window. The tiny preset's 0.90 is the lowest window of
+    # its training world (0.909; the median is 0.954) less 0.01. 0: off.
+    trust_floor: float = 0.0
 
     def __post_init__(self) -> None:
         if len(self.channels) != 5:
             raise InputError(f"fusion.channels must hold 5 widths, got {self.channels!r}")
+        if not 0 <= self.trust_floor <= 1:
+            raise InputError(f"fusion.trust_floor must be in [0, 1], got {self.trust_floor}")
+        if self.trust_floor > 0 and not self.quality_inputs:
+            raise InputError("fusion.trust_floor needs fusion.quality_inputs (the trust maps)")
         if self.bev_motion not in BEV_MOTIONS:
             raise InputError(
                 f"fusion.bev_motion must be one of {BEV_MOTIONS}, got {self.bev_motion!r}"
@@ -93,11 +105,20 @@ class FusionConfig:
     def tiny(cls) -> FusionConfig:
         # skip_scale 1: the BEV label leads by under one logit at the start, so the ~100
         # steps of a CPU run can move the U-Net's corrections past it (at 4 they could not)
-        return cls(voxel_dim=4, channels=(16, 24, 32, 48, 64), skip_scale=1.0, lovasz_voxels=32_768)
+        # quality_inputs and trust_floor: the fusion on worlds it was not trained on (README)
+        return cls(
+            voxel_dim=4,
+            channels=(16, 24, 32, 48, 64),
+            skip_scale=1.0,
+            lovasz_voxels=32_768,
+            quality_inputs=True,
+            trust_floor=0.90,
+        )
 
 
 BEV_MOTIONS = ("last-pair", "constant-velocity", "instances")
 QUALITY_MAPS = 2  # trust maps per future frame: BEV-flow coverage, tokenizer reconstruction
+UNTRUSTED_LOGIT = 30.0  # the BEV label's logit where the fusion keeps BEV flow (trust_floor)
 
 
 @dataclass
@@ -346,6 +367,8 @@ class QualityFusion(nn.Module):
         logits = head.float().reshape(n, x, y, z, c)  # float32 under autocast too
         logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
         logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
+        if trust is not None and self.cfg.trust_floor > 0 and not self.training:
+            logits = self._keep_bev_where_untrusted(logits, bev, trust)
 
         output = FusionOutput(
             logits=logits.reshape(b, f, x, y, z, c).permute(0, 1, 5, 2, 3, 4),  # a view
@@ -356,6 +379,16 @@ class QualityFusion(nn.Module):
         target = target.reshape(n, x, y, z)
         mask = None if mask is None else mask.reshape(n, x, y, z)
         return output, fusion_loss(logits.permute(0, 4, 1, 2, 3), target, self.cfg, mask)
+
+    def _keep_bev_where_untrusted(self, logits: Tensor, bev: Tensor, trust: Tensor) -> Tensor:
+        """``logits (N, X, Y, Z, C)`` with BEV flow's label forced in the covered columns of
+        every frame whose mean reconstruction there is below ``cfg.trust_floor``."""
+        covered = trust[:, 0] > 0.5  # (N, X, Y)
+        seen = covered.sum((1, 2)).clamp(min=1)
+        recon = (trust[:, 1] * covered).sum((1, 2)) / seen  # (N,)
+        keep = covered & (recon < self.cfg.trust_floor)[:, None, None]  # (N, X, Y)
+        forced = F.one_hot(bev, logits.shape[-1]).to(logits.dtype) * UNTRUSTED_LOGIT
+        return torch.where(keep[..., None, None], forced, logits)
 
     def _check_quality(self, quality: Tensor | None, probs: Tensor) -> None:
         if not self.cfg.quality_inputs:

@@ -13,13 +13,16 @@ Each stage starts from the best checkpoint of the one before (``OUT/<stage>/best
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
+from fsfnet.labels import FREE, NUM_LABELS, NUM_SEMANTIC
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.train.trainer import Stage
 
@@ -129,15 +132,56 @@ class WindowCache:
     def __init__(self) -> None:
         self._items: dict[WindowKey, Any] = {}
 
-    def get(self, batch: dict[str, Any], compute: Callable[[list[int]], Sequence[T]]) -> list[T]:
-        """The batch's entries, in batch order; ``compute(rows)`` gives those of the batch rows
-        ``rows`` that are missing, one per row."""
+    def get(
+        self,
+        batch: dict[str, Any],
+        compute: Callable[[list[int]], Sequence[T]],
+        rows: Sequence[int] | None = None,
+    ) -> list[T]:
+        """The entries of the batch's ``rows`` (default: all), in that order;
+        ``compute(missing)`` gives those of the batch rows ``missing``, one per row."""
         keys = _keys(batch)
-        missing = [i for i, k in enumerate(keys) if k not in self._items]
+        wanted = list(range(len(keys))) if rows is None else list(rows)
+        missing = [i for i in wanted if keys[i] not in self._items]
         if missing:
             for i, value in zip(missing, compute(missing), strict=True):
                 self._items[keys[i]] = value
-        return [self._items[k] for k in keys]
+        return [self._items[keys[i]] for i in wanted]
+
+
+VQEntry = tuple[torch.Tensor | None, torch.Tensor | None]  # cached code vectors, trust maps
+
+
+@dataclass(frozen=True)
+class LowTrustWorld:
+    """How a low-trust window disguises its world: classes relabelled and the whole world
+    moved up or down (another sensor height, another ground level)."""
+
+    relabel: torch.Tensor  # int64 (18,): label -> label, free kept
+    shift: int  # voxel levels the world moves up (> 0: the bottom level repeats) or down
+
+    def apply(self, labels: torch.Tensor) -> torch.Tensor:
+        """``labels (..., Z)`` of this world."""
+        out = self.relabel.to(labels.device)[labels]
+        k = abs(self.shift)
+        if self.shift > 0:
+            bottom = out[..., :1].expand(*out.shape[:-1], k)
+            return torch.cat([bottom, out[..., :-k]], dim=-1)
+        if self.shift < 0:
+            return torch.cat([out[..., k:], torch.full_like(out[..., :k], FREE)], dim=-1)
+        return out
+
+
+def low_trust_world(key: WindowKey) -> LowTrustWorld:
+    """The disguise of window ``key``, the same every time: 0-3 pairs of semantic classes
+    swapped and a shift of -2..2 levels, not both none."""
+    rng = np.random.default_rng(zlib.crc32(f"{key[0]}/{key[1]}".encode()))
+    pairs, shift = int(rng.integers(0, 4)), int(rng.integers(-2, 3))
+    pairs = max(pairs, int(shift == 0))
+    chosen = rng.choice(NUM_SEMANTIC, size=2 * pairs, replace=False)
+    relabel = np.arange(NUM_LABELS)
+    relabel[chosen[0::2]], relabel[chosen[1::2]] = chosen[1::2], chosen[0::2]
+    return LowTrustWorld(torch.from_numpy(relabel), shift)
 
 
 def _freeze(module: M) -> M:
@@ -320,6 +364,11 @@ class FusionStage(Stage):
         )
         self._bev = WindowCache()
         self._vq = WindowCache()
+        self._bev_low = WindowCache()  # the same from a relabelled history
+        self._vq_low = WindowCache()
+        self.low_trust_share = train.low_trust_share if model.cfg.fusion.vq_input else 0.0
+        self.relabel_world = train.low_trust_relabel == "world"
+        self._low_draws = torch.Generator().manual_seed(train.seed + 1)
 
     def fast_parameters(self) -> list[nn.Parameter]:
         """The fusion's per-voxel tables (gate, class weights, skip scale)."""
@@ -345,25 +394,29 @@ class FusionStage(Stage):
             for part in (self.fusion, self.model.planning)
         ]
 
-    def _bev_forecast(self, batch: dict[str, Any]) -> torch.Tensor:
-        """``FSFNet.bev_forecast`` of the batch (B, F, X, Y, Z), cached per window."""
+    def _bev_forecast(
+        self, batch: dict[str, Any], history: torch.Tensor, low: list[int]
+    ) -> torch.Tensor:
+        """``FSFNet.bev_forecast`` of ``history`` (B, F, X, Y, Z), cached per window (the
+        ``low`` rows, relabelled, in a cache of their own)."""
 
         def compute(rows: list[int]) -> list[np.ndarray]:
-            history = torch.as_tensor(batch["history"])[rows].numpy()
-            return list(self.model.bev_forecast(np.ascontiguousarray(history)))
+            frames = history[rows].to("cpu", torch.uint8).numpy()
+            return list(self.model.bev_forecast(np.ascontiguousarray(frames)))
 
-        stacked = np.stack(self._bev.get(batch, compute))  # (B, F, X, Y, Z) uint8
+        stacked = np.stack(self._cached(batch, compute, low, self._bev, self._bev_low))
         return torch.from_numpy(stacked).to(self.device).long()
 
     @torch.no_grad()
-    def _vq_probs(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``FSFNet.vq_forecast_with_quality`` of the batch: VQ-Mamba's forecast
+    def _vq_probs(
+        self, batch: dict[str, Any], history: torch.Tensor, low: list[int]
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``FSFNet.vq_forecast_with_quality`` of ``history``: VQ-Mamba's forecast
         (B, F, 18, X, Y, Z) and the trust maps (B, F, 2, X, Y) or None. What
-        ``FSFNet.fusion_latents`` gives is cached per window, so a window seen again only
-        pays for the decoding."""
-        history = _labels(batch, "history", self.device)
+        ``FSFNet.fusion_latents`` gives is cached per window (the ``low`` rows, relabelled,
+        in a cache of their own), so a window seen again only pays for the decoding."""
 
-        def compute(rows: list[int]) -> list[tuple[torch.Tensor | None, torch.Tensor | None]]:
+        def compute(rows: list[int]) -> list[VQEntry]:
             latents, quality = self.model.fusion_latents(history[rows])
             latents = None if latents is None else latents.cpu()
             quality = None if quality is None else quality.to("cpu", torch.float16)
@@ -375,19 +428,62 @@ class FusionStage(Stage):
                 for j in range(len(rows))
             ]
 
-        entries = self._vq.get(batch, compute)
+        entries = self._cached(batch, compute, low, self._vq, self._vq_low)
         latents = _stacked([e[0] for e in entries], self.device)
         probs = self.model.fusion_probs(latents, history)
         quality = _stacked([e[1] for e in entries], self.device)
         return probs, None if quality is None else quality.float()
 
+    @staticmethod
+    def _cached(
+        batch: dict[str, Any],
+        compute: Callable[[list[int]], Sequence[T]],
+        low: list[int],
+        clean_cache: WindowCache,
+        low_cache: WindowCache,
+    ) -> list[T]:
+        """Every row's entry: the ``low`` rows' from ``low_cache``, the others' from
+        ``clean_cache``."""
+        clean = [i for i in range(len(_keys(batch))) if i not in low]
+        entries: dict[int, T] = dict(
+            zip(clean, clean_cache.get(batch, compute, clean), strict=True)
+        )
+        if low:
+            entries.update(zip(low, low_cache.get(batch, compute, low), strict=True))
+        return [entries[i] for i in range(len(entries))]
+
     def inputs(self, batch: dict[str, Any]) -> dict[str, Any]:
-        probs, quality = self._vq_probs(batch)
+        return self._inputs(batch, low_trust=True)
+
+    def _inputs(self, batch: dict[str, Any], low_trust: bool) -> dict[str, Any]:
+        """The module's inputs; with ``low_trust``, a ``train.low_trust_share`` of the rows
+        are low-trust windows (:func:`low_trust_world`): VQ-Mamba reads their disguised history,
+        and with ``train.low_trust_relabel="world"`` the BEV flow and the target are of the
+        relabelled world too."""
+        history = _labels(batch, "history", self.device)
+        target = _labels(batch, "future", self.device)
+        low: list[int] = []
+        if low_trust and self.low_trust_share > 0:
+            draws = torch.rand(history.shape[0], generator=self._low_draws)
+            low = [i for i, d in enumerate(draws.tolist()) if d < self.low_trust_share]
+        swapped = history
+        if low:
+            worlds = [low_trust_world(key) for key in _keys(batch)]
+
+            def disguised(labels: torch.Tensor) -> torch.Tensor:
+                rows = [worlds[i].apply(x) if i in low else x for i, x in enumerate(labels)]
+                return torch.stack(rows)
+
+            swapped = disguised(history)
+            if self.relabel_world:
+                target = disguised(target)
+        probs, quality = self._vq_probs(batch, swapped, low)
+        bev_history = swapped if self.relabel_world else history
         return {
-            "bev_labels": self._bev_forecast(batch),
+            "bev_labels": self._bev_forecast(batch, bev_history, low if self.relabel_world else []),
             "vq_probs": probs,
             "quality": quality,
-            "target": _labels(batch, "future", self.device),
+            "target": target,
             "history_traj": torch.as_tensor(batch["history_traj"]).to(self.device).float(),
             "target_traj": torch.as_tensor(batch["future_traj"]).to(self.device).float(),
         }
@@ -398,7 +494,7 @@ class FusionStage(Stage):
         losses: list[float] = []
         l2: list[float] = []
         for batch in batches:
-            inputs = self.inputs(batch)
+            inputs = self._inputs(batch, low_trust=False)
             (fused, traj), loss = module(**inputs)
             losses.append(float(loss["loss"]))
             l2.append(float((traj.float() - inputs["target_traj"]).norm(dim=-1).mean()))
