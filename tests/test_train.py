@@ -348,7 +348,7 @@ def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset
 
 def test_low_trust_worlds_relabel_and_move_by_hand() -> None:
     from fsfnet.labels import FREE
-    from fsfnet.train.stages import LowTrustWorld, low_trust_world
+    from fsfnet.train.low_trust import LowTrustWorld, low_trust_world
 
     world = low_trust_world(("scene-0001", 3))
     assert torch.equal(world.relabel, low_trust_world(("scene-0001", 3)).relabel)  # fixed
@@ -368,7 +368,8 @@ def test_low_trust_worlds_relabel_and_move_by_hand() -> None:
 
 def test_low_trust_windows_disguise_what_the_fusion_reads(trained: Path, dataset: Path) -> None:
     from fsfnet.data.loader import collate
-    from fsfnet.train.stages import FusionStage, low_trust_world
+    from fsfnet.train.low_trust import low_trust_world
+    from fsfnet.train.stages import FusionStage
 
     model = FSFNet.load(trained / "predictor" / "best.pt", "cpu")
     windows = OccWindows(dataset, "train", grid=GRID)

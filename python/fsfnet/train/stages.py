@@ -13,17 +13,15 @@ Each stage starts from the best checkpoint of the one before (``OUT/<stage>/best
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
-from fsfnet.labels import FREE, NUM_LABELS, NUM_SEMANTIC
 from fsfnet.metrics import OccupancyMetrics
+from fsfnet.train.low_trust import WindowKey, low_trust_world
 from fsfnet.train.trainer import Stage
 
 if TYPE_CHECKING:
@@ -31,7 +29,6 @@ if TYPE_CHECKING:
     from fsfnet.models.predictor import Predictor
     from fsfnet.models.tokenizer import Tokenizer
 
-WindowKey = tuple[str, int]
 M = TypeVar("M", bound=nn.Module)
 T = TypeVar("T")
 
@@ -150,38 +147,6 @@ class WindowCache:
 
 
 VQEntry = tuple[torch.Tensor | None, torch.Tensor | None]  # cached code vectors, trust maps
-
-
-@dataclass(frozen=True)
-class LowTrustWorld:
-    """How a low-trust window disguises its world: classes relabelled and the whole world
-    moved up or down (another sensor height, another ground level)."""
-
-    relabel: torch.Tensor  # int64 (18,): label -> label, free kept
-    shift: int  # voxel levels the world moves up (> 0: the bottom level repeats) or down
-
-    def apply(self, labels: torch.Tensor) -> torch.Tensor:
-        """``labels (..., Z)`` of this world."""
-        out = self.relabel.to(labels.device)[labels]
-        k = abs(self.shift)
-        if self.shift > 0:
-            bottom = out[..., :1].expand(*out.shape[:-1], k)
-            return torch.cat([bottom, out[..., :-k]], dim=-1)
-        if self.shift < 0:
-            return torch.cat([out[..., k:], torch.full_like(out[..., :k], FREE)], dim=-1)
-        return out
-
-
-def low_trust_world(key: WindowKey) -> LowTrustWorld:
-    """The disguise of window ``key``, the same every time: 0-3 pairs of semantic classes
-    swapped and a shift of -2..2 levels, not both none."""
-    rng = np.random.default_rng(zlib.crc32(f"{key[0]}/{key[1]}".encode()))
-    pairs, shift = int(rng.integers(0, 4)), int(rng.integers(-2, 3))
-    pairs = max(pairs, int(shift == 0))
-    chosen = rng.choice(NUM_SEMANTIC, size=2 * pairs, replace=False)
-    relabel = np.arange(NUM_LABELS)
-    relabel[chosen[0::2]], relabel[chosen[1::2]] = chosen[1::2], chosen[0::2]
-    return LowTrustWorld(torch.from_numpy(relabel), shift)
 
 
 def _freeze(module: M) -> M:
