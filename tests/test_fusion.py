@@ -282,6 +282,12 @@ def test_an_untrusted_frame_keeps_bev_flow_where_it_saw_inside_the_grid() -> Non
     assert bool((labels[:, 0] == 11).all())  # frame 0 trusted: the gate's choice
     assert bool((labels[:, 1, :, 3:] == 4).all())  # frame 1, covered: BEV flow's label
     assert bool((labels[:, 1, :, :3] == 11).all())  # frame 1, band: still the fusion's
+    fill = torch.full((1, 2, 12, 10, 16), 13)  # e.g. the last frame's own columns there
+    with torch.no_grad():
+        out = fusion(bev_one, probs_one.float(), quality=quality, band_fill=fill)[0]
+    labels = out.logits.argmax(dim=2)
+    assert bool((labels[:, 1, :, :3] == 13).all())  # frame 1, band: the fill given
+    assert bool((labels[:, 1, :, 3:] == 4).all()) and bool((labels[:, 0] == 11).all())
     with torch.no_grad():  # training sees every window as it is
         trained = fusion.train()(bev_one, probs_one.float(), quality=quality)[0].logits
     assert bool((trained.argmax(dim=2) == 11).all())

@@ -79,8 +79,9 @@ class FusionConfig:
     # Beyond the paper, with quality_inputs: a future frame whose covered columns the
     # tokenizer reconstructs worse than this on average (trust map 1, the share of a column's
     # voxels coded and decoded right) is a world VQ-Mamba cannot code, so it cannot forecast
-    # it either: there the fusion keeps BEV flow's label in every covered column (the band
-    # entering the grid, which BEV flow cannot know, stays the fusion's). At inference (eval
+    # it either: there the fusion keeps BEV flow's label in every covered column, and
+    # FSFNet.forecast fills the band entering the grid (which BEV flow cannot know) with the
+    # last frame's own columns there, Copy-Paste's guess, not a learned one. At inference (eval
     # mode) only: training sees every window. The tiny preset's 0.90 is the lowest window of
     # its training world (0.909; the median is 0.954) less 0.01. 0: off.
     trust_floor: float = 0.0
@@ -315,6 +316,7 @@ class QualityFusion(nn.Module):
         target: Tensor | None = None,
         mask: Tensor | None = None,
         quality: Tensor | None = None,
+        band_fill: Tensor | None = None,
     ) -> tuple[FusionOutput, dict[str, Tensor]]:
         """Fuse ``bev_labels`` (B, F, X, Y, Z) with ``vq_probs`` (B, F, 18, X, Y, Z).
 
@@ -322,6 +324,8 @@ class QualityFusion(nn.Module):
         their weighted sum ``loss``; ``mask`` (bool, like ``target``) restricts them to some
         voxels (e.g. ``mask_camera`` for the Occ3D protocol). ``quality`` (B, F, 2, X, Y),
         the trust maps, is required with ``cfg.quality_inputs`` and refused without.
+        ``band_fill`` (B, F, X, Y, Z), labels for the band entering the grid of a frame below
+        ``cfg.trust_floor`` (at inference), e.g. the last frame's own columns there.
         """
         self._check(bev_labels, vq_probs, target)
         self._check_quality(quality, vq_probs)
@@ -368,7 +372,8 @@ class QualityFusion(nn.Module):
         logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
         logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
         if trust is not None and self.cfg.trust_floor > 0 and not self.training:
-            logits = self._keep_bev_where_untrusted(logits, bev, trust)
+            fill = None if band_fill is None else band_fill.reshape(n, x, y, z).long()
+            logits = self._keep_bev_where_untrusted(logits, bev, trust, fill)
 
         output = FusionOutput(
             logits=logits.reshape(b, f, x, y, z, c).permute(0, 1, 5, 2, 3, 4),  # a view
@@ -380,14 +385,19 @@ class QualityFusion(nn.Module):
         mask = None if mask is None else mask.reshape(n, x, y, z)
         return output, fusion_loss(logits.permute(0, 4, 1, 2, 3), target, self.cfg, mask)
 
-    def _keep_bev_where_untrusted(self, logits: Tensor, bev: Tensor, trust: Tensor) -> Tensor:
+    def _keep_bev_where_untrusted(
+        self, logits: Tensor, bev: Tensor, trust: Tensor, band_fill: Tensor | None
+    ) -> Tensor:
         """``logits (N, X, Y, Z, C)`` with BEV flow's label forced in the covered columns of
-        every frame whose mean reconstruction there is below ``cfg.trust_floor``."""
+        every frame whose mean reconstruction there is below ``cfg.trust_floor``, and
+        ``band_fill``'s (N, X, Y, Z), when given, in the rest of such a frame."""
         covered = trust[:, 0] > 0.5  # (N, X, Y)
         seen = covered.sum((1, 2)).clamp(min=1)
         recon = (trust[:, 1] * covered).sum((1, 2)) / seen  # (N,)
-        keep = covered & (recon < self.cfg.trust_floor)[:, None, None]  # (N, X, Y)
-        forced = F.one_hot(bev, logits.shape[-1]).to(logits.dtype) * UNTRUSTED_LOGIT
+        untrusted = (recon < self.cfg.trust_floor)[:, None, None]  # (N, 1, 1)
+        labels = bev if band_fill is None else torch.where(covered[..., None], bev, band_fill)
+        keep = untrusted & (covered if band_fill is None else torch.ones_like(covered))
+        forced = F.one_hot(labels, logits.shape[-1]).to(logits.dtype) * UNTRUSTED_LOGIT
         return torch.where(keep[..., None, None], forced, logits)
 
     def _check_quality(self, quality: Tensor | None, probs: Tensor) -> None:
