@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -241,10 +242,11 @@ class FSFNetConfig:
         upgraded, derived = _upgrade(data)
         cfg: FSFNetConfig = _from_dict(cls, upgraded, "config")
         for key, value in derived.items():
-            if value != _derived_value(cfg, key):
+            source, read = _DERIVED[key]
+            if value != read(cfg):
                 raise InputError(
-                    f"{key} = {value!r} disagrees with {_DERIVED[key]} "
-                    f"({_derived_value(cfg, key)!r}), which it now follows"
+                    f"{key} = {value!r} disagrees with {source} ({read(cfg)!r}), "
+                    "which it now follows"
                 )
         return cfg
 
@@ -267,7 +269,7 @@ class FSFNetConfig:
             key, sep, raw = item.partition("=")
             path = _OLD_TRAIN_KEYS.get(key, key).split(".")
             if key in _DERIVED:
-                raise InputError(f"{key} is not a field: it follows {_DERIVED[key]}")
+                raise InputError(f"{key} is not a field: it follows {_DERIVED[key][0]}")
             node: Any = data
             for name in path[:-1]:
                 node = node.get(name) if isinstance(node, dict) else None
@@ -285,15 +287,15 @@ class FSFNetConfig:
         return self.from_dict(data)
 
 
-# Sizes older configs stored in the parts; each now follows the named source.
-_DERIVED: dict[str, str] = {
-    "tokenizer.height": "data.grid (its Z)",
-    "fusion.heights": "data.grid (its Z)",
-    "predictor.history": "data.history",
-    "predictor.future": "data.future",
-    "predictor.num_codes": "tokenizer.num_codes",
-    "predictor.code_dim": "tokenizer.code_dim",
-    "planning.feature_dim": "fusion.channels[0]",
+# Sizes older configs stored in the parts: each now follows the named source, read so.
+_DERIVED: dict[str, tuple[str, Callable[[FSFNetConfig], Any]]] = {
+    "tokenizer.height": ("data.grid (its Z)", lambda cfg: cfg.data.grid[2]),
+    "fusion.heights": ("data.grid (its Z)", lambda cfg: cfg.data.grid[2]),
+    "predictor.history": ("data.history", lambda cfg: cfg.data.history),
+    "predictor.future": ("data.future", lambda cfg: cfg.data.future),
+    "predictor.num_codes": ("tokenizer.num_codes", lambda cfg: cfg.tokenizer.num_codes),
+    "predictor.code_dim": ("tokenizer.code_dim", lambda cfg: cfg.tokenizer.code_dim),
+    "planning.feature_dim": ("fusion.channels[0]", lambda cfg: cfg.fusion.channels[0]),
 }
 # The flat per-stage training fields of older configs -> their place now.
 _OLD_TRAIN_KEYS: dict[str, str] = {
@@ -331,19 +333,6 @@ def _upgrade(data: Any) -> tuple[Any, dict[str, Any]]:
                         raise InputError(f"config gives both {old} and {new}: keep {new}")
                     train[stage] = {**schedule, field_name: value}
     return data, derived
-
-
-def _derived_value(cfg: FSFNetConfig, key: str) -> Any:
-    """Today's value of a size that older configs stored in the parts."""
-    return {
-        "tokenizer.height": cfg.data.grid[2],
-        "fusion.heights": cfg.data.grid[2],
-        "predictor.history": cfg.data.history,
-        "predictor.future": cfg.data.future,
-        "predictor.num_codes": cfg.tokenizer.num_codes,
-        "predictor.code_dim": cfg.tokenizer.code_dim,
-        "planning.feature_dim": cfg.fusion.channels[0],
-    }[key]
 
 
 _PART_TYPES: dict[str, Any] = {

@@ -395,8 +395,13 @@ class QualityFusion(nn.Module):
         seen = covered.sum((1, 2)).clamp(min=1)
         recon = (trust[:, 1] * covered).sum((1, 2)) / seen  # (N,)
         untrusted = (recon < self.cfg.trust_floor)[:, None, None]  # (N, 1, 1)
-        labels = bev if band_fill is None else torch.where(covered[..., None], bev, band_fill)
-        keep = untrusted & (covered if band_fill is None else torch.ones_like(covered))
+        if band_fill is None:
+            labels, keep = bev, untrusted & covered
+        else:
+            labels, keep = (
+                torch.where(covered[..., None], bev, band_fill),
+                untrusted.expand_as(covered),
+            )
         forced = F.one_hot(labels, logits.shape[-1]).to(logits.dtype) * UNTRUSTED_LOGIT
         return torch.where(keep[..., None, None], forced, logits)
 

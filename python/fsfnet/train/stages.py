@@ -409,7 +409,7 @@ class FusionStage(Stage):
     ) -> list[T]:
         """Every row's entry: the ``low`` rows' from ``low_cache``, the others' from
         ``clean_cache``."""
-        clean = [i for i in range(len(_keys(batch))) if i not in low]
+        clean = [i for i in range(len(batch["scene"])) if i not in low]
         entries: dict[int, T] = dict(
             zip(clean, clean_cache.get(batch, compute, clean), strict=True)
         )
