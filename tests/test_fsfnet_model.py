@@ -313,6 +313,7 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
 
     data = FSFNetConfig.preset("tiny").to_dict()
     for part, keys in {
+        "tokenizer": ("local_codes",),
         "predictor": ("ego_align", "voxel_loss", "voxel_crop", "decode"),
         "fusion": ("vq_input",),
         "planning": ("extrapolation", "correction_speed"),
@@ -326,12 +327,14 @@ def test_a_config_written_before_the_learning_options_reads_as_what_it_was() -> 
         0.0,
         "argmax",
     )
+    assert not old.tokenizer.local_codes  # the conv encoder its weights were trained as
     assert old.fusion.vq_input and old.planning.extrapolation == "constant-velocity"
     assert old.planning.correction_speed == 0.0
     assert old.train.predictor.fast_lr_scale == 1.0
     # the presets use the new forms
     tiny = FSFNetConfig.preset("tiny")
     assert tiny.predictor.ego_align and tiny.planning.extrapolation == "constant-acceleration"
+    assert tiny.tokenizer.local_codes and not FSFNetConfig.preset("paper").tokenizer.local_codes
     assert not FSFNetConfig.preset("paper").predictor.ego_align  # the paper's predictor
 
 

@@ -267,29 +267,33 @@ def test_trust_maps_enter_the_gate_by_class_and_start_switched_off() -> None:
         QualityFusion(PAPER_INPUTS, heights=16)(bev, probs, quality=low)
 
 
-def test_an_untrusted_frame_keeps_bev_flow_where_it_saw_inside_the_grid() -> None:
+def test_an_untrusted_window_keeps_bev_flow_where_it_saw_inside_the_grid() -> None:
     cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True, trust_floor=0.9)
     fusion = QualityFusion(cfg, heights=16).eval()
-    bev_one = torch.full((1, 2, 12, 10, 16), 4)  # BEV says car, VQ says road, confidently
-    probs_one = F.one_hot(torch.full((1, 2, 12, 10, 16), 11), C).permute(0, 1, 5, 2, 3, 4)
+    shape = (3, 2, 12, 10, 16)  # three windows of two future frames
+    bev_one = torch.full(shape, 4)  # BEV says car, VQ says road, confidently
+    probs_one = F.one_hot(torch.full(shape, 11), C).permute(0, 1, 5, 2, 3, 4).float()
     with torch.no_grad():
         fusion.gate_pair[4, 11] = 20.0  # the gate trusts VQ-Mamba for this pair
-    quality = torch.ones(1, 2, 2, 12, 10)
+    quality = torch.ones(3, 2, 2, 12, 10)
     quality[:, :, 0, :, :3] = 0.0  # the band entering the grid: three columns of y
-    quality[:, 1, 1] = 0.8  # frame 1: the tokenizer reconstructs 0.8 of the covered columns
+    quality[1, :, 1] = 0.8  # window 1: the tokenizer reconstructs 0.8 of the covered columns
+    # window 2: its second frame sees nothing inside the grid (a fast ego) and reconstructs
+    # nothing there, but the window is judged on what its frames saw together: trusted
+    quality[2, 1] = 0.0
     with torch.no_grad():
-        labels = fusion(bev_one, probs_one.float(), quality=quality)[0].logits.argmax(dim=2)
-    assert bool((labels[:, 0] == 11).all())  # frame 0 trusted: the gate's choice
-    assert bool((labels[:, 1, :, 3:] == 4).all())  # frame 1, covered: BEV flow's label
-    assert bool((labels[:, 1, :, :3] == 11).all())  # frame 1, band: still the fusion's
-    fill = torch.full((1, 2, 12, 10, 16), 13)  # e.g. the last frame's own columns there
+        labels = fusion(bev_one, probs_one, quality=quality)[0].logits.argmax(dim=2)
+    assert bool((labels[[0, 2]] == 11).all())  # trusted windows: the gate's choice
+    assert bool((labels[1, :, :, 3:] == 4).all())  # window 1, covered: BEV flow's label
+    assert bool((labels[1, :, :, :3] == 11).all())  # window 1, band: still the fusion's
+    fill = torch.full(shape, 13)  # e.g. the last frame's own columns there
     with torch.no_grad():
-        out = fusion(bev_one, probs_one.float(), quality=quality, band_fill=fill)[0]
+        out = fusion(bev_one, probs_one, quality=quality, band_fill=fill)[0]
     labels = out.logits.argmax(dim=2)
-    assert bool((labels[:, 1, :, :3] == 13).all())  # frame 1, band: the fill given
-    assert bool((labels[:, 1, :, 3:] == 4).all()) and bool((labels[:, 0] == 11).all())
+    assert bool((labels[1, :, :, :3] == 13).all())  # window 1, band: the fill given
+    assert bool((labels[1, :, :, 3:] == 4).all()) and bool((labels[[0, 2]] == 11).all())
     with torch.no_grad():  # training sees every window as it is
-        trained = fusion.train()(bev_one, probs_one.float(), quality=quality)[0].logits
+        trained = fusion.train()(bev_one, probs_one, quality=quality)[0].logits
     assert bool((trained.argmax(dim=2) == 11).all())
     with pytest.raises(InputError, match=r"trust_floor needs fusion\.quality_inputs"):
         dataclasses.replace(PAPER_INPUTS, trust_floor=0.5)

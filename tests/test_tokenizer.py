@@ -180,3 +180,26 @@ def test_zero_initialised_temporal_mamba_starts_as_identity() -> None:
             _tokenizer(_small_config(temporal_zero_init=False)).latents(frames),
             _tokenizer(_small_config(temporal_mamba=False)).latents(frames),
         )
+
+
+@pytest.mark.parametrize("local", [True, False])
+def test_local_codes_depend_on_their_own_columns_only(local: bool) -> None:
+    # Two sequences that differ in one 4 x 4 column block of every frame: with local codes
+    # every other token keeps its pre-quantization vector (so its code), whatever the
+    # neighbour holds; the conv encoder (3x3 kernels, GroupNorm over the map) moves them all.
+    torch.manual_seed(0)
+    gen = torch.Generator().manual_seed(1)
+    tokenizer = _tokenizer(_small_config(local_codes=local)).eval()
+    frames = _boxes(gen, 3, 16, 8, 4)[None]  # (1, 3, 16, 16, 8), tokens 4 x 4
+    other = frames.clone()
+    other[:, :, 4:8, 8:12] = torch.randint(0, 18, (1, 3, 4, 4, 8), generator=gen)
+    with torch.no_grad():
+        a, b = tokenizer.latents(frames), tokenizer.latents(other)  # (1, 3, 4, 4, c)
+    moved = (a - b).abs().amax(dim=(0, 1, 4))  # (4, 4): largest change per token
+    assert moved[1, 2] > 1e-3  # the changed token itself
+    others = torch.ones(4, 4, dtype=torch.bool)
+    others[1, 2] = False
+    if local:
+        assert float(moved[others].max()) < 1e-5
+    else:
+        assert float(moved[others].min()) > 1e-4

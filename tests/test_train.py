@@ -130,6 +130,40 @@ def test_fusion_starts_at_the_bev_flow_and_keeps_the_best(trained: Path) -> None
     assert load_checkpoint(stage / "best.pt")["metrics"]["miou"] == max(scores)
 
 
+def test_predictor_keeps_its_best_code_accuracy(trained: Path) -> None:
+    # The predictor is kept by its own objective: best.pt holds the highest validation code
+    # accuracy among the copy it starts as and the trained checkpoints (the first one wins a
+    # tie), whatever the mIoU of the decoded codes says.
+    stage = trained / "predictor"
+    metrics = [load_checkpoint(path)["metrics"] for path in sorted(stage.glob("epoch-*"))]
+    assert len(metrics) >= 2 and metrics[0]["code_accuracy"] == metrics[0]["repeat_code_accuracy"]
+    accuracies = [m["code_accuracy"] for m in metrics]
+    best = load_checkpoint(stage / "best.pt")
+    assert best["metrics"]["code_accuracy"] == max(accuracies)
+    assert best["epoch"] == accuracies.index(max(accuracies))
+
+
+def test_a_resumed_run_does_not_compare_scores_of_another_rule(
+    trained: Path, dataset: Path, tmp_path: Path
+) -> None:
+    # A predictor run begun by a release that kept its best mIoU (tens of points) must not
+    # keep that number as the bar for code accuracies (below 1): the next validation wins.
+    out = tmp_path / "run"
+    shutil.copytree(trained / "tokenizer", out / "tokenizer")
+    args = ["train", "--data", str(dataset), "--stage", "predictor", "--out", str(out), *SMALL]
+    assert main([*args, "--set", "train.predictor.epochs=1"]) == 0
+    last = out / "predictor" / "last.pt"
+    payload = torch.load(last, map_location="cpu", weights_only=False)
+    assert payload["extra"]["score_name"] == "code_accuracy"
+    del payload["extra"]["score_name"]  # as an older release wrote it, with its mIoU
+    payload["extra"]["best_score"] = 50.0
+    torch.save(payload, last)
+    assert main([*args, "--resume", "--set", "train.predictor.epochs=2"]) == 0
+    best = load_checkpoint(out / "predictor" / "best.pt")
+    assert best["step"] == load_checkpoint(last)["step"] == 2
+    assert best["extra"]["best_score"] == best["metrics"]["code_accuracy"]
+
+
 def test_fusion_tables_learn_at_their_own_rate() -> None:
     from fsfnet.train.stages import FusionStage
 

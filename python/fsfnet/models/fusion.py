@@ -76,14 +76,14 @@ class FusionConfig:
     # "last-pair" is the paper's single homography; "instances" also carries every moving
     # object of a movable class by its own motion; "constant-velocity" the robust ego model.
     bev_motion: str = "last-pair"
-    # Beyond the paper, with quality_inputs: a future frame whose covered columns the
-    # tokenizer reconstructs worse than this on average (trust map 1, the share of a column's
-    # voxels coded and decoded right) is a world VQ-Mamba cannot code, so it cannot forecast
-    # it either: there the fusion keeps BEV flow's label in every covered column, and
-    # FSFNet.forecast fills the band entering the grid (which BEV flow cannot know) with the
-    # last frame's own columns there, Copy-Paste's guess, not a learned one. At inference (eval
-    # mode) only: training sees every window. The tiny preset's 0.90 is the lowest window of
-    # its training world (0.909; the median is 0.954) less 0.01. 0: off.
+    # Beyond the paper, with quality_inputs: a window whose covered columns (over all its
+    # future frames) the tokenizer reconstructs worse than this on average (trust map 1, the
+    # share of a column's voxels coded and decoded right) is a world VQ-Mamba cannot code, so
+    # it cannot forecast it either: there the fusion keeps BEV flow's label in every covered
+    # column, and FSFNet.forecast fills the band entering the grid (which BEV flow cannot
+    # know) with the last frame's own columns there, Copy-Paste's guess, not a learned one.
+    # At inference (eval mode) only: training sees every window. The tiny preset's 0.885 is
+    # the lowest window of the demo's training world (0.896; median 0.953) less 0.01. 0: off.
     trust_floor: float = 0.0
 
     def __post_init__(self) -> None:
@@ -113,7 +113,7 @@ class FusionConfig:
             skip_scale=1.0,
             lovasz_voxels=32_768,
             quality_inputs=True,
-            trust_floor=0.90,
+            trust_floor=0.885,
         )
 
 
@@ -373,7 +373,7 @@ class QualityFusion(nn.Module):
         logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
         if trust is not None and self.cfg.trust_floor > 0 and not self.training:
             fill = None if band_fill is None else band_fill.reshape(n, x, y, z).long()
-            logits = self._keep_bev_where_untrusted(logits, bev, trust, fill)
+            logits = self._keep_bev_where_untrusted(logits, bev, trust, fill, f)
 
         output = FusionOutput(
             logits=logits.reshape(b, f, x, y, z, c).permute(0, 1, 5, 2, 3, 4),  # a view
@@ -386,15 +386,19 @@ class QualityFusion(nn.Module):
         return output, fusion_loss(logits.permute(0, 4, 1, 2, 3), target, self.cfg, mask)
 
     def _keep_bev_where_untrusted(
-        self, logits: Tensor, bev: Tensor, trust: Tensor, band_fill: Tensor | None
+        self, logits: Tensor, bev: Tensor, trust: Tensor, band_fill: Tensor | None, frames: int
     ) -> Tensor:
-        """``logits (N, X, Y, Z, C)`` with BEV flow's label forced in the covered columns of
-        every frame whose mean reconstruction there is below ``cfg.trust_floor``, and
-        ``band_fill``'s (N, X, Y, Z), when given, in the rest of such a frame."""
-        covered = trust[:, 0] > 0.5  # (N, X, Y)
-        seen = covered.sum((1, 2)).clamp(min=1)
-        recon = (trust[:, 1] * covered).sum((1, 2)) / seen  # (N,)
-        untrusted = (recon < self.cfg.trust_floor)[:, None, None]  # (N, 1, 1)
+        """``logits (N, X, Y, Z, C)``, N = windows x ``frames``, with BEV flow's label forced
+        in the covered columns of every frame of a window whose mean reconstruction over the
+        covered columns of all its frames is below ``cfg.trust_floor``, and ``band_fill``'s
+        (N, X, Y, Z), when given, in the rest of such a window's frames. (One world, one
+        verdict: a late frame of a fast window covers a sliver at the grid's edge, or
+        nothing, and would be judged on that alone.)"""
+        covered = trust[:, 0] > 0.5  # (N, X, Y), N = windows x frames
+        per_window = (-1, frames, *covered.shape[1:])  # (B, F, X, Y)
+        seen = covered.reshape(per_window).sum((1, 2, 3)).clamp(min=1)
+        recon = (trust[:, 1] * covered).reshape(per_window).sum((1, 2, 3)) / seen  # (B,)
+        untrusted = (recon < self.cfg.trust_floor).repeat_interleave(frames)[:, None, None]
         if band_fill is None:
             labels, keep = bev, untrusted & covered
         else:

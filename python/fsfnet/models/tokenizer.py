@@ -80,6 +80,13 @@ class TokenizerConfig:
     # Zero-initialised output projections of the temporal Mamba: it starts as the identity
     # (residual), so the untrained SSM does not scramble the encoder's features.
     temporal_zero_init: bool = False
+    # Beyond the paper: every token's code depends on its own columns (and, through the
+    # temporal Mamba, on the same token's earlier frames) only: the encoder's convs see no
+    # neighbouring token (1x1 kernels, 2x2 stride-2 downsamplings) and normalise each
+    # position over its channels, not over the frame (GroupNorm mixes the whole map into every
+    # code). Identical columns then get identical codes, whatever surrounds them; the decoder
+    # keeps its 3x3 convs. False: the conv encoder of OccWorld.
+    local_codes: bool = False
     kmeans_init: int = 0  # Lloyd iterations on the first training batch to seed the codebook
     # Training mode only: each batch is cut to one random (train_crop x train_crop) window
     # (same place in every frame) before encoding; a conv encoder learns the same from
@@ -115,6 +122,12 @@ class TokenizerConfig:
             height_bias=True,
             logit_gain=10.0,
             temporal_zero_init=True,
+            # measured on the demo's data (600 tokenizer steps each): identical 4 x 4 columns
+            # keep their code 79 % of the time from the aligned last frame to the future
+            # frame (conv encoder: 30 %), reconstruction is better (80.3 / 48.5 against
+            # 78.9 / 45.4 IoU / mIoU), and the predictor's code accuracy leaves the copy's
+            # (0.24 against 0.15 after 400 steps; conv: 0.115 against 0.119)
+            local_codes=True,
         )
 
     @property
@@ -273,15 +286,16 @@ class Tokenizer(nn.Module):
 
 
 class ResBlock(nn.Module):
-    """GroupNorm-SiLU-conv twice, plus the input."""
+    """GroupNorm-SiLU-conv twice, plus the input (``local``: LayerNorm per position)."""
 
-    def __init__(self, channels: int, kernel: int = 3) -> None:
+    def __init__(self, channels: int, kernel: int = 3, local: bool = False) -> None:
         super().__init__()
+        norm = PositionNorm if local else _norm  # local: each position normalised alone
         self.body = nn.Sequential(
-            _norm(channels),
+            norm(channels),
             nn.SiLU(),
             nn.Conv2d(channels, channels, kernel, padding=kernel // 2),
-            _norm(channels),
+            norm(channels),
             nn.SiLU(),
             nn.Conv2d(channels, channels, kernel, padding=kernel // 2),
         )
@@ -293,20 +307,45 @@ class ResBlock(nn.Module):
 class _Encoder(nn.Module):
     def __init__(self, folded: int, cfg: TokenizerConfig) -> None:
         super().__init__()
-        ch = cfg.channels
-        layers: list[nn.Module] = [
-            nn.Conv2d(folded, ch[0], cfg.in_kernel, padding=cfg.in_kernel // 2)
-        ]
-        for i in range(len(ch) - 1):
-            kernel = cfg.in_kernel if i == 0 else 3
-            layers += [ResBlock(ch[i], kernel) for _ in range(cfg.res_blocks)]
-            layers.append(nn.Conv2d(ch[i], ch[i + 1], 3, stride=2, padding=1))
-        layers += [ResBlock(ch[-1]) for _ in range(cfg.res_blocks)]
-        layers += [_norm(ch[-1]), nn.SiLU(), nn.Conv2d(ch[-1], cfg.code_dim, 1)]
-        self.net = nn.Sequential(*layers)
+        self.net = _local_encoder(folded, cfg) if cfg.local_codes else _conv_encoder(folded, cfg)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.net(x)
+
+
+def _conv_encoder(folded: int, cfg: TokenizerConfig) -> nn.Sequential:
+    ch = cfg.channels
+    layers: list[nn.Module] = [nn.Conv2d(folded, ch[0], cfg.in_kernel, padding=cfg.in_kernel // 2)]
+    for i in range(len(ch) - 1):
+        kernel = cfg.in_kernel if i == 0 else 3
+        layers += [ResBlock(ch[i], kernel) for _ in range(cfg.res_blocks)]
+        layers.append(nn.Conv2d(ch[i], ch[i + 1], 3, stride=2, padding=1))
+    layers += [ResBlock(ch[-1]) for _ in range(cfg.res_blocks)]
+    layers += [_norm(ch[-1]), nn.SiLU(), nn.Conv2d(ch[-1], cfg.code_dim, 1)]
+    return nn.Sequential(*layers)
+
+
+def _local_encoder(folded: int, cfg: TokenizerConfig) -> nn.Sequential:
+    """:func:`_conv_encoder` with no view across tokens (``cfg.local_codes``)."""
+    ch = cfg.channels
+    layers: list[nn.Module] = [nn.Conv2d(folded, ch[0], 1)]
+    for i in range(len(ch) - 1):
+        layers += [ResBlock(ch[i], 1, local=True) for _ in range(cfg.res_blocks)]
+        layers.append(nn.Conv2d(ch[i], ch[i + 1], 2, stride=2))
+    layers += [ResBlock(ch[-1], 1, local=True) for _ in range(cfg.res_blocks)]
+    layers += [PositionNorm(ch[-1]), nn.SiLU(), nn.Conv2d(ch[-1], cfg.code_dim, 1)]
+    return nn.Sequential(*layers)
+
+
+class PositionNorm(nn.Module):
+    """LayerNorm over the channels of every position of ``(n, c, h, w)`` on its own."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
 
 class _Decoder(nn.Module):

@@ -247,6 +247,15 @@ class PredictorStage(Stage):
         """The copy bonus."""
         return [self.predictor.copy_logit]
 
+    score_name = "code_accuracy"
+
+    def score(self, metrics: dict[str, float]) -> float | None:
+        """The predictor is kept by its own objective, validation code accuracy. (By the mIoU
+        of its decoded codes the copy it starts as wins on the demo: a code it learns to
+        name right is often a variant of the copy's that decodes no better, and one it
+        names wrong costs a rare class more.)"""
+        return metrics.get("code_accuracy")
+
     @torch.no_grad()
     def _window_codes(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """``(predictor inputs, future codes)`` of a batch, from ``VQMamba.target_codes``

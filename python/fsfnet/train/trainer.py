@@ -3,11 +3,12 @@
 A :class:`Stage` says what is trained (``module``, whose ``forward(**inputs)`` returns
 ``(output, losses)``), how a loader batch becomes its inputs (moving to the device and
 running the frozen parts), how it is validated, and, through hooks with defaults, what it
-does at a fresh start, which parameters learn faster and how gradients are clipped.
+does at a fresh start, which parameters learn faster, how gradients are clipped and what
+``best.pt`` keeps (:meth:`Stage.score`).
 :class:`Trainer` does the rest: AdamW with a warm-up + cosine schedule, gradient clipping,
 mixed precision on CUDA, DistributedDataParallel, a progress bar, the JSONL metrics log and
 the checkpoints (``epoch-NNN.pt`` per validated epoch, the newest ``keep_epochs`` kept;
-``best.pt`` by validation mIoU; ``last.pt``).
+``best.pt`` by the stage's score, validation mIoU unless it says otherwise; ``last.pt``).
 """
 
 from __future__ import annotations
@@ -57,6 +58,12 @@ class Stage:
 
     def begin(self) -> None:
         """Called once when a run of the stage starts afresh (not when it resumes)."""
+
+    score_name = "miou"  # names the rule of :meth:`score` in checkpoints
+
+    def score(self, metrics: dict[str, float]) -> float | None:
+        """What ``best.pt`` keeps the highest of (validation mIoU, else minus the loss)."""
+        return _score(metrics)
 
     def fast_parameters(self) -> list[nn.Parameter]:
         """Parameters that learn at ``fast_lr_scale`` x the stage's lr (none by default)."""
@@ -217,7 +224,10 @@ class Trainer:
         self.step = int(payload["step"])
         self.epoch = int(payload["epoch"])
         extra = payload.get("extra", {})
-        self.best_score = extra.get("best_score")
+        # a best score measured by another rule (a run begun by an older release) cannot be
+        # compared: the next validation sets best.pt afresh
+        same_rule = extra.get("score_name", Stage.score_name) == self.stage.score_name
+        self.best_score = extra.get("best_score") if same_rule else None
         if "torch_rng" in extra:  # random voxel subsets, code restarts: continue the same stream
             torch.set_rng_state(extra["torch_rng"])
 
@@ -392,7 +402,7 @@ class Trainer:
         from) and ``best.pt`` when the validation score improved."""
         last = self.out_dir / "last.pt"
         if self.ctx.is_main:
-            score = _score(metrics)
+            score = self.stage.score(metrics)
             improved = self.best_score is None or (score is not None and score > self.best_score)
             if improved and score is not None:
                 self.best_score = score
@@ -408,6 +418,7 @@ class Trainer:
                 "extra": {
                     "total_steps": self.plan.total,
                     "best_score": self.best_score,
+                    "score_name": self.stage.score_name,
                     "torch_rng": torch.get_rng_state(),
                 },
             }
