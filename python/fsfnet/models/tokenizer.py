@@ -85,7 +85,8 @@ class TokenizerConfig:
     # neighbouring token (1x1 kernels, 2x2 stride-2 downsamplings) and normalise each
     # position over its channels, not over the frame (GroupNorm mixes the whole map into every
     # code). Identical columns then get identical codes, whatever surrounds them; the decoder
-    # keeps its 3x3 convs. False: the conv encoder of OccWorld.
+    # keeps its 3x3 convs (and ``in_kernel``, which the encoder then does not read). False:
+    # the conv encoder of OccWorld.
     local_codes: bool = False
     kmeans_init: int = 0  # Lloyd iterations on the first training batch to seed the codebook
     # Training mode only: each batch is cut to one random (train_crop x train_crop) window
