@@ -238,8 +238,10 @@ class FSFNet(nn.Module):
                 vq = probs.argmax(dim=2)
                 return _to_labels(torch.where(bev_labels != FREE, bev_labels, vq)), None
             band_fill = None
-            if self.cfg.fusion.trust_floor > 0:  # the last frame's own columns in the band
-                band_fill = self.vq.aligned(frames)[0][:, :, -1]  # (B, F, X, Y, Z)
+            if self.cfg.fusion.trust_floor > 0:
+                # the last frame's own columns: what its ego-aligned warp holds in the band
+                # entering the grid, the only place the fusion reads band_fill
+                band_fill = frames[:, -1:].long().expand_as(bev_labels)  # (B, F, X, Y, Z)
             fused, _ = self.fusion(bev_labels, probs, quality=quality, band_fill=band_fill)
             if history_traj is not None:
                 past = torch.from_numpy(history_traj).to(device)
