@@ -172,14 +172,10 @@ class TrainConfig:
 
     def stage(self, name: str) -> StageSchedule:
         """The schedule of stage ``name`` (one of :data:`STAGES`)."""
-        schedules = {
-            "tokenizer": self.tokenizer,
-            "predictor": self.predictor,
-            "fusion": self.fusion,
-        }
-        if name not in schedules:
+        if name not in STAGES:
             raise InputError(f"stage must be one of {STAGES}, got {name!r}")
-        return schedules[name]
+        schedule: StageSchedule = getattr(self, name)
+        return schedule
 
     @classmethod
     def paper(cls) -> TrainConfig:

@@ -127,8 +127,8 @@ class ModelMethod:
 
     def predict(self, batch: dict[str, Any]) -> Prediction:
         history = np.asarray(host(batch["history"]))  # any integer labels; forecast checks
-        steps = self.model.cfg.data.history
-        motion = future_ego_motion(batch, steps) if self.ego_motion else None
+        history_len = self.model.cfg.data.history
+        motion = future_ego_motion(batch, history_len) if self.ego_motion else None
         past = None
         if self.name == "fsfnet" and "history_traj" in batch:
             past = np.asarray(batch["history_traj"], dtype=np.float32)

@@ -399,6 +399,8 @@ class QualityFusion(nn.Module):
         seen = covered.reshape(per_window).sum((1, 2, 3)).clamp(min=1)
         recon = (trust[:, 1] * covered).reshape(per_window).sum((1, 2, 3)) / seen  # (B,)
         untrusted = (recon < self.cfg.trust_floor).repeat_interleave(frames)[:, None, None]
+        if not bool(untrusted.any()):
+            return logits
         if band_fill is None:
             labels, keep = bev, untrusted & covered
         else:
@@ -406,7 +408,7 @@ class QualityFusion(nn.Module):
                 torch.where(covered[..., None], bev, band_fill),
                 untrusted.expand_as(covered),
             )
-        forced = F.one_hot(labels, logits.shape[-1]).to(logits.dtype) * UNTRUSTED_LOGIT
+        forced = torch.zeros_like(logits).scatter_(-1, labels[..., None], UNTRUSTED_LOGIT)
         return torch.where(keep[..., None, None], forced, logits)
 
     def _check_quality(self, quality: Tensor | None, probs: Tensor) -> None:

@@ -57,12 +57,12 @@ def check_stage_folders(run: StageRun) -> None:
         raise InputError("resume and overwrite exclude each other: pick one")
     if run.resume or run.overwrite:
         return
-    for stage in run.stages:
-        if stage_files(run.out / stage):
-            raise InputError(
-                f"{run.out / stage} holds an earlier run: --resume continues it, "
-                "--overwrite trains it afresh over it (or pick another --out)"
-            )
+    found = earlier_run(run)
+    if found:
+        raise InputError(
+            f"{found[0].parent} holds an earlier run: --resume continues it, "
+            "--overwrite trains it afresh over it (or pick another --out)"
+        )
 
 
 def earlier_run(run: StageRun) -> list[Path]:

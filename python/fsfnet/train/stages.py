@@ -442,10 +442,11 @@ class FusionStage(Stage):
             low = [i for i, d in enumerate(draws.tolist()) if d < self.low_trust_share]
         swapped = history
         if low:
-            worlds = [low_trust_world(key) for key in _keys(batch)]
+            keys = _keys(batch)
+            worlds = {i: low_trust_world(keys[i]) for i in low}
 
             def disguised(labels: torch.Tensor) -> torch.Tensor:
-                rows = [worlds[i].apply(x) if i in low else x for i, x in enumerate(labels)]
+                rows = [worlds[i].apply(x) if i in worlds else x for i, x in enumerate(labels)]
                 return torch.stack(rows)
 
             swapped = disguised(history)
