@@ -11,86 +11,145 @@ world built here, unlike the generator: a straight road and a crossing street, t
 driving at 5 m/s, cars at 2 to 16 m/s, a car turning at a constant rate, crossing traffic,
 pedestrians crossing, a platoon of cars bumper to bumper and a van parked against a building.
 
+On the synthetic town a last row, ``bound``, is what no per-object forecast of this kind can
+beat: every object that moves at least a cell a frame, found without error in the last
+frame (the voxels of its box there) and carried by its true velocity of the last frame pair
+(the generator's tracks), composed with BEV flow's own ego motion; the rest is the plain
+warp of the last frame without those objects.
+
     python benchmarks/bench_instances.py [--scenes 3] [--frames 14] [--grid 200 200 16]
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 from fsfnet import bevflow
-from fsfnet.data.occ3d import OccWindows
-from fsfnet.data.synth import generate
-from fsfnet.labels import MOVABLE_CLASSES
+from fsfnet.data.synth import SceneData, SynthConfig, make_scene
+from fsfnet.labels import FREE, MOVABLE_CLASSES, VOXEL_SIZE
 from fsfnet.testing import street_sequences
 
-METHODS = ("copy", "last-pair", "instances")
 DYNAMIC = np.isin(np.arange(256), MOVABLE_CLASSES)
 STATIC = [c for c in range(17) if c not in MOVABLE_CLASSES]
+STEPS = 4
 
 
-def forecast(method: str, history: np.ndarray, steps: int) -> np.ndarray:
+def forecast(method: str, history: np.ndarray) -> np.ndarray:
     if method == "copy":
-        return np.repeat(history[-1:], steps, 0)
-    return bevflow.forecast(history, steps, motion=method)  # type: ignore[arg-type]
+        return np.repeat(history[-1:], STEPS, 0)
+    return bevflow.forecast(history, STEPS, motion=method)  # type: ignore[arg-type]
 
 
-def score(sequences: list[tuple[np.ndarray, np.ndarray]], steps: int) -> dict[str, np.ndarray]:
-    """``method -> (steps, 2)``: dynamic IoU and static mIoU in %, per horizon."""
-    out = {}
-    for method in METHODS:
-        dynamic = np.zeros((steps, 2))
-        static = np.zeros((steps, len(STATIC), 2))
-        for history, future in sequences:
-            pred = forecast(method, history, steps)
-            for k in range(steps):
-                p, g = DYNAMIC[pred[k]], DYNAMIC[future[k]]
-                dynamic[k] += [(p & g).sum(), (p | g).sum()]
-                for j, c in enumerate(STATIC):
-                    pc, gc = pred[k] == c, future[k] == c
-                    static[k, j] += [(pc & gc).sum(), (pc | gc).sum()]
-        table = np.zeros((steps, 2))
-        table[:, 0] = 100 * dynamic[:, 0] / np.maximum(dynamic[:, 1], 1)
-        for k in range(steps):
-            present = static[k, :, 1] > 0
-            table[k, 1] = 100 * np.mean(static[k, present, 0] / static[k, present, 1])
-        out[method] = table
+def score(windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``(steps, 2)`` dynamic IoU and static mIoU in %, per horizon, of (history, future,
+    forecast) windows."""
+    dynamic = np.zeros((STEPS, 2))
+    static = np.zeros((STEPS, len(STATIC), 2))
+    for _, future, pred in windows:
+        for k in range(STEPS):
+            p, g = DYNAMIC[pred[k]], DYNAMIC[future[k]]
+            dynamic[k] += [(p & g).sum(), (p | g).sum()]
+            for j, c in enumerate(STATIC):
+                pc, gc = pred[k] == c, future[k] == c
+                static[k, j] += [(pc & gc).sum(), (pc | gc).sum()]
+    table = np.zeros((STEPS, 2))
+    table[:, 0] = 100 * dynamic[:, 0] / np.maximum(dynamic[:, 1], 1)
+    for k in range(STEPS):
+        present = static[k, :, 1] > 0
+        table[k, 1] = 100 * np.mean(static[k, present, 0] / static[k, present, 1])
+    return table
+
+
+def synth_scenes(
+    scenes: int, frames: int, grid: tuple[int, int, int], **knobs: object
+) -> list[SceneData]:
+    """The scenes ``fsfnet synth --seed 77`` writes, with their traffic's tracks."""
+    config = SynthConfig(grid=grid, **knobs)  # type: ignore[arg-type]
+    return [make_scene(np.random.default_rng([77, i]), frames, config) for i in range(scenes)]
+
+
+def planar(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def bound(scene: SceneData, last: int) -> np.ndarray:
+    """The ``bound`` forecast of the history ending at frame ``last`` (module docstring)."""
+    history = scene.semantics[last - 3 : last + 1].copy()
+    grid = history.shape[1:]
+    pose = scene.poses[last]
+    ego = planar(pose[0, 3], pose[1, 3], np.arctan2(pose[1, 0], pose[0, 0]))
+    centres = [(np.arange(n) + 0.5 - n / 2) * VOXEL_SIZE for n in grid[:2]]  # metres, ego frame
+    x, y = np.meshgrid(*centres, indexing="ij")
+    world = np.einsum("ij,jab->iab", ego, np.stack([x, y, np.ones_like(x)]))
+    pair, _ = bevflow.estimate_homography(*bevflow.height_map(history[-2:]))
+    movers = []
+    for agent in scene.agents:
+        step = agent.track[last, :2] - agent.track[last - 1, :2]
+        if np.hypot(*step) < VOXEL_SIZE:
+            continue
+        local = np.linalg.inv(planar(*agent.track[last])) @ world.reshape(3, -1)
+        length, width, _ = agent.size
+        inside = (np.abs(local[0]) <= length / 2 + VOXEL_SIZE) & (
+            np.abs(local[1]) <= width / 2 + VOXEL_SIZE
+        )
+        voxels = inside.reshape(grid[:2])[..., None] & (history[-1] == agent.label)
+        if voxels.any():
+            movers.append((agent, voxels))
+            history[-1][voxels] = FREE
+    out = bevflow.forecast(history, STEPS, motion="last-pair")
+    to_metric = np.array(
+        [[0.0, VOXEL_SIZE, centres[0][0]], [VOXEL_SIZE, 0.0, centres[1][0]], [0, 0, 1]]
+    )
+    for agent, voxels in movers:
+        i, j, z = np.nonzero(voxels)
+        pixels = np.stack([j, i, np.ones_like(i)]).astype(float)  # (u, v, 1)
+        track = agent.track
+        for k in range(1, STEPS + 1):
+            moved = planar(*(track[last] + k * (track[last] - track[last - 1])))
+            motion = np.linalg.inv(ego) @ moved @ np.linalg.inv(planar(*track[last])) @ ego
+            h = np.linalg.matrix_power(pair, k) @ np.linalg.inv(to_metric) @ motion @ to_metric
+            p = h @ pixels
+            u, v = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
+            ok = (v >= 0) & (v < grid[0]) & (u >= 0) & (u < grid[1])
+            out[k - 1, v[ok], u[ok], z[ok]] = agent.label
     return out
 
 
-def synth_sequences(
-    folder: Path, scenes: int, frames: int, grid: tuple[int, int, int], **knobs: object
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    data = generate(
-        folder, scenes=scenes, frames=frames, seed=77, grid=grid, split_val=0, progress=False,
-        **knobs,
-    )  # fmt: skip
-    windows = OccWindows(data, "train", 4, 4, grid=grid)
-    return [(windows[i]["history"], windows[i]["future"]) for i in range(len(windows))]
-
-
 def print_table(name: str, tables: dict[str, np.ndarray]) -> None:
-    steps = len(tables["copy"])
-    head = [f"Next-{k + 1}" for k in range(steps)]
+    head = [f"Next-{k + 1}" for k in range(STEPS)]
     print(f"\n### {name}\n")
     columns = ["dynamic IoU " + head[0], *head[1:], "static mIoU " + head[0], *head[1:]]
     print("| forecast | " + " | ".join(columns) + " |")
-    print("|---|" + "---|" * (2 * steps))
+    print("|---|" + "---|" * (2 * STEPS))
     for method, table in tables.items():
         cells = [f"{v:.1f}" for v in table[:, 0]] + [f"{v:.1f}" for v in table[:, 1]]
         print(f"| {method} | " + " | ".join(cells) + " |")
-    ratio = tables["instances"][:, 0] / np.maximum(tables["last-pair"][:, 0], 1e-9)
-    gain = tables["instances"][:, 0] - tables["last-pair"][:, 0]
-    static = tables["instances"][:, 1] - tables["last-pair"][:, 1]
-    print(
-        "\nper-object / plain dynamic IoU: " + ", ".join(f"{r:.2f}x" for r in ratio)
-        + "; difference " + ", ".join(f"{g:+.1f}" for g in gain)
-        + "; static mIoU difference " + ", ".join(f"{d:+.2f}" for d in static)
-    )  # fmt: skip
+    for method in [m for m in ("instances", "bound") if m in tables]:
+        ratio = tables[method][:, 0] / np.maximum(tables["last-pair"][:, 0], 1e-9)
+        gain = tables[method][:, 0] - tables["last-pair"][:, 0]
+        static = tables[method][:, 1] - tables["last-pair"][:, 1]
+        print(
+            f"\n{method} / plain dynamic IoU: " + ", ".join(f"{r:.2f}x" for r in ratio)
+            + "; difference " + ", ".join(f"{g:+.1f}" for g in gain)
+            + "; static mIoU difference " + ", ".join(f"{d:+.2f}" for d in static)
+        )  # fmt: skip
+
+
+def report(
+    name: str,
+    windows: list[tuple[np.ndarray, np.ndarray]],
+    bounds: list[np.ndarray] | None = None,
+) -> None:
+    tables = {
+        method: score([(h, f, forecast(method, h)) for h, f in windows])
+        for method in ("copy", "last-pair", "instances")
+    }
+    if bounds is not None:
+        tables["bound"] = score([(h, f, b) for (h, f), b in zip(windows, bounds, strict=True)])
+    print_table(f"{name}: {len(windows)} windows", tables)
 
 
 def main() -> None:
@@ -105,12 +164,15 @@ def main() -> None:
         "synthetic town, dense traffic": {"density": 2.5},
         "synthetic town, clean labels": {"border_noise": 0.0, "flicker": 0.0, "holes": 0.0},
     }
-    with tempfile.TemporaryDirectory(prefix="fsfnet-bench-instances-") as tmp:
-        for i, (name, knobs) in enumerate(worlds.items()):
-            sequences = synth_sequences(Path(tmp) / str(i), args.scenes, args.frames, grid, **knobs)
-            print_table(f"{name}: {len(sequences)} windows", score(sequences, 4))
+    for name, knobs in worlds.items():
+        scenes = synth_scenes(args.scenes, args.frames, grid, **knobs)
+        lasts = [(s, t) for s in scenes for t in range(3, args.frames - STEPS)]
+        windows = [
+            (s.semantics[t - 3 : t + 1], s.semantics[t + 1 : t + 1 + STEPS]) for s, t in lasts
+        ]
+        report(name, windows, [bound(s, t) for s, t in lasts])
     sequences = [s for seed in range(args.scenes) for s in street_sequences(grid, 16, seed)]
-    print_table(f"street world built here: {len(sequences)} windows", score(sequences, 4))
+    report("street world built here", sequences)
 
 
 if __name__ == "__main__":

@@ -23,14 +23,9 @@ pub fn is_movable(label: u8) -> bool {
 pub fn movable_map(vol: &[u8], grid: Grid) -> Vec<u8> {
     let mut out = vec![NONE; grid.cells()];
     if grid.z == 16 {
-        let (columns, _) = vol.as_chunks::<16>();
         vectorized(
             #[inline(always)]
-            || {
-                for (o, column) in out.iter_mut().zip(columns) {
-                    *o = highest_movable_16(column);
-                }
-            },
+            || highest_movable_16(vol, &mut out),
         );
     } else {
         for (o, column) in out.iter_mut().zip(vol.chunks_exact(grid.z)) {
@@ -40,23 +35,25 @@ pub fn movable_map(vol: &[u8], grid: Grid) -> Vec<u8> {
     out
 }
 
-/// The label of the highest movable voxel of a column of 16 levels (bottom first, labels at
-/// most 127, as validated ones are), or [`NONE`]: the column as one 128-bit word, the high
-/// bit of each byte set where the label is in 2..=10 and not 8 (byte-wise additions that
-/// never carry from one byte into the next), then the highest byte so marked.
+/// [`movable_map`] of columns of 16 levels, a block of columns at a time: every voxel that is
+/// not movable set to 0 (a byte-wise select, many voxels an instruction), then each column
+/// read as one 128-bit word whose highest non-zero byte is its highest movable voxel.
 #[inline(always)]
-fn highest_movable_16(column: &[u8; 16]) -> u8 {
-    const ONES: u128 = u128::from_le_bytes([1; 16]);
-    const HIGH: u128 = ONES * 0x80;
-    let x = u128::from_le_bytes(*column);
-    let at_least_2 = x + ONES * (0x80 - 2); // high bit set where the byte is >= 2
-    let above_10 = x + ONES * (0x7f - 10); // ... where it is > 10
-    let y = x ^ (ONES * 8);
-    let is_8 = !(((y & !HIGH) + !HIGH) | y | !HIGH); // ... where it is exactly 8
-    let movable = at_least_2 & !above_10 & !is_8 & HIGH;
-    match movable {
-        0 => NONE,
-        _ => column[((127 - movable.leading_zeros()) / 8) as usize],
+fn highest_movable_16(vol: &[u8], out: &mut [u8]) {
+    const COLUMNS: usize = 64; // a block of 1 KiB, in the L1 cache
+    let mut movable = [0u8; 16 * COLUMNS];
+    for (out, block) in out.chunks_mut(COLUMNS).zip(vol.chunks(16 * COLUMNS)) {
+        let movable = &mut movable[..block.len()];
+        for (m, &label) in movable.iter_mut().zip(block) {
+            *m = if is_movable(label) { label } else { 0 };
+        }
+        let (columns, _) = movable.as_chunks::<16>();
+        for (o, column) in out.iter_mut().zip(columns) {
+            let word = u128::from_le_bytes(*column);
+            if word != 0 {
+                *o = column[((127 - word.leading_zeros()) / 8) as usize];
+            }
+        }
     }
 }
 
@@ -131,13 +128,10 @@ pub fn components(map: &[u8], rows: usize, cols: usize) -> (Vec<u32>, Vec<Compon
             for (s, x) in sums.iter_mut().zip([uf, vf, uf * uf, uf * vf, vf * vf]) {
                 *s += x;
             }
-            for dv in -1isize..=1 {
-                for du in -1isize..=1 {
-                    let (nv, nu) = (v as isize + dv, u as isize + du);
-                    if nv < 0 || nu < 0 || nv >= rows as isize || nu >= cols as isize {
-                        continue;
-                    }
-                    let next = nv as usize * cols + nu as usize;
+            let (u_lo, u_hi) = (u.saturating_sub(1), (u + 1).min(cols - 1));
+            for nv in v.saturating_sub(1)..=(v + 1).min(rows - 1) {
+                let row = nv * cols;
+                for next in row + u_lo..=row + u_hi {
                     if ids[next] == u32::MAX && map[next] == class {
                         ids[next] = id;
                         stack.push(next);

@@ -9,6 +9,7 @@ use crate::components::{components, is_movable, movable_map, Component};
 use crate::forecast::rigid_parameters;
 use crate::grid::Grid;
 use crate::homography::{apply, Homography};
+use crate::tracking::{cut_by_edge, least_squares_step, matches, overlap_step, turn_between, Back};
 use crate::warp::rounded_index;
 use crate::FREE;
 
@@ -18,11 +19,15 @@ pub struct ObjectParams {
     /// The fastest an object may move: matches farther apart are not the same object. The
     /// default, 20 cells, is 8 m per frame at 0.4 m voxels: 16 m/s (58 km/h) at 2 Hz.
     pub max_speed: f64,
-    /// Below this speed (and turn rate) an object is parked and moves with the ego: 1 cell,
-    /// 0.8 m/s at 0.4 m and 2 Hz (slower, the jitter of an outline would set it adrift).
+    /// Below this speed an object is parked and moves with the ego: 1 cell, 0.8 m/s at 0.4 m
+    /// and 2 Hz (slower, the jitter of an outline would set it adrift).
     pub min_speed: f64,
     /// The largest turn per frame (0.5 rad at 2 Hz is a sharp turn at walking pace).
     pub max_turn: f64,
+    /// The tightest turn a vehicle drives, in cells: an object turns per frame at most its
+    /// step over this radius (12.5 cells, 5 m at 0.4 m: a car at full lock), so that the
+    /// outline noise of a slow or parked object does not spin it.
+    pub min_turn_radius: f64,
 }
 
 impl Default for ObjectParams {
@@ -31,6 +36,7 @@ impl Default for ObjectParams {
             max_speed: 20.0,
             min_speed: 1.0,
             max_turn: 0.5,
+            min_turn_radius: 12.5,
         }
     }
 }
@@ -48,7 +54,10 @@ pub struct Mover {
 /// The movers of the last of `frames` (oldest first, at least two), given the ego homography
 /// `ego` from each frame to the next (the last pair's, taken as constant over the history).
 /// Components are matched frame to frame, greedily by distance after the ego motion, within
-/// the same class, a size within a factor of 2, and `max_speed`. An object's motion is the
+/// the same class, a size within a factor of 2 (any size for an object cut by the grid's
+/// border, whose visible part grows or shrinks), and `max_speed`; a cut object's step is the
+/// best overlap of its cells rather than its centroid's ([`crate::tracking`]). An object's
+/// motion is the
 /// least-squares line through its centroids along the chain of matches (seen in the last
 /// frame's pixels), as far back as every step stays within 2 cells (or half the last step)
 /// of the last one: the outline of a car changes with the viewpoint and the noise, and one
@@ -75,11 +84,22 @@ pub fn movers(
     // the step between them
     let back: Vec<Vec<Option<Back>>> = (1..n)
         .map(|m| {
-            let mut by_to = vec![None; labelled[m].1.len()];
-            for (_, j, i, shift) in
-                matches(&labelled[m - 1].1, &labelled[m].1, ego, params.max_speed)
-            {
-                by_to[j] = Some((i, shift));
+            let ((ids_a, from), (ids_b, to)) = (&labelled[m - 1], &labelled[m]);
+            let mut by_to = vec![None; to.len()];
+            for (_, j, i, step) in matches(from, to, ego, params.max_speed, grid) {
+                let (a, b) = (
+                    (ids_a.as_slice(), i, &from[i]),
+                    (ids_b.as_slice(), j, &to[j]),
+                );
+                let cut = cut_by_edge(a.2, grid) || cut_by_edge(b.2, grid);
+                by_to[j] = Some((
+                    i,
+                    if cut {
+                        overlap_step(a, b, ego, grid, step)
+                    } else {
+                        step
+                    },
+                ));
             }
             by_to
         })
@@ -115,10 +135,13 @@ pub fn movers(
             (m, at) = (m - 1, i);
         }
         let shift = least_squares_step(&steps);
-        let turn = turns.iter().sum::<f64>() / turns.len().max(1) as f64;
-        if shift.0.hypot(shift.1) < params.min_speed && turn.abs() < 0.05 {
+        let speed = shift.0.hypot(shift.1);
+        if speed < params.min_speed {
             continue; // parked: the ego warp carries it
         }
+        let turn = turns.iter().sum::<f64>() / turns.len().max(1) as f64;
+        let most = speed / params.min_turn_radius.max(f64::MIN_POSITIVE);
+        let turn = turn.clamp(-most, most);
         out.push(Mover {
             id: j as u32,
             component: component.clone(),
@@ -128,86 +151,6 @@ pub fn movers(
     }
     let ids = labelled.pop().map(|(ids, _)| ids).unwrap_or_default();
     (ids, out)
-}
-
-/// A match back in time: the index of the component in the frame before, and the step.
-type Back = (usize, (f64, f64));
-
-/// The slope of the least-squares line through the positions that `steps` (latest first)
-/// link, one frame apart.
-fn least_squares_step(steps: &[(f64, f64)]) -> (f64, f64) {
-    // positions at t = 0, -1, ..., -k (latest first), from the steps between them
-    let mut positions = vec![(0.0, 0.0)];
-    for step in steps {
-        let &(u, v) = positions.last().unwrap_or(&(0.0, 0.0));
-        positions.push((u - step.0, v - step.1));
-    }
-    let k = positions.len() as f64;
-    let t_mean = -(k - 1.0) / 2.0;
-    let (mut num_u, mut num_v, mut den) = (0.0, 0.0, 0.0);
-    let mean = positions
-        .iter()
-        .fold((0.0, 0.0), |a, p| (a.0 + p.0 / k, a.1 + p.1 / k));
-    for (index, p) in positions.iter().enumerate() {
-        let dt = -(index as f64) - t_mean;
-        num_u += dt * (p.0 - mean.0);
-        num_v += dt * (p.1 - mean.1);
-        den += dt * dt;
-    }
-    (num_u / den, num_v / den)
-}
-
-/// One-to-one matches of the components `from` (mapped by `ego`) to `to`: `(distance, index
-/// in to, index in from, shift)`, nearest pairs first (ties by index: deterministic), of the
-/// same class, a size within a factor of 2 and at most `max_speed` apart.
-fn matches(
-    from: &[Component],
-    to: &[Component],
-    ego: &Homography,
-    max_speed: f64,
-) -> Vec<(f64, usize, usize, (f64, f64))> {
-    let mut pairs = Vec::new();
-    for (j, b) in to.iter().enumerate() {
-        for (i, a) in from.iter().enumerate() {
-            let size_ratio = a.cells.max(b.cells) as f64 / a.cells.min(b.cells) as f64;
-            if a.class != b.class || size_ratio > 2.0 {
-                continue;
-            }
-            let Some(seen) = apply(ego, a.centroid.0, a.centroid.1) else {
-                continue;
-            };
-            let shift = (b.centroid.0 - seen.0, b.centroid.1 - seen.1);
-            let squared = shift.0 * shift.0 + shift.1 * shift.1; // no libm call per pair
-            if squared <= max_speed * max_speed {
-                pairs.push((squared.sqrt(), j, i, shift));
-            }
-        }
-    }
-    pairs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
-    let (mut used_to, mut used_from) = (vec![false; to.len()], vec![false; from.len()]);
-    pairs.retain(|&(_, j, i, _)| {
-        let free = !used_to[j] && !used_from[i];
-        if free {
-            used_to[j] = true;
-            used_from[i] = true;
-        }
-        free
-    });
-    pairs
-}
-
-/// The yaw of `b` relative to `a` once the ego's turn is taken out, from the long axes of
-/// both (0 when either is too round to have one), wrapped to the nearer end of the axis and
-/// clamped to `max_turn`.
-fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn: f64) -> f64 {
-    let ((angle_a, long_a), (angle_b, long_b)) = (a.axis(), b.axis());
-    if long_a < 2.0 || long_b < 2.0 {
-        return 0.0;
-    }
-    let pi = std::f64::consts::PI;
-    let mut turn = angle_b - angle_a - ego_turn;
-    turn -= pi * (turn / pi).round(); // an axis has no head: angles are equal modulo pi
-    turn.clamp(-max_turn, max_turn)
 }
 
 /// The object motion of `mover` over `k` frames, as a homography of the last frame's pixels.
@@ -352,7 +295,7 @@ fn source_cell(p: [f64; 3], grid: Grid) -> Option<usize> {
 
 /// The cell `H (u, v)` falls in (nearest, ties to even), or `None` outside the grid.
 #[inline]
-fn cell_of(h: &Homography, u: f64, v: f64, grid: Grid) -> Option<usize> {
+pub(crate) fn cell_of(h: &Homography, u: f64, v: f64, grid: Grid) -> Option<usize> {
     source_cell(
         [0, 1, 2].map(|r| h[(r, 0)] * u + h[(r, 1)] * v + h[(r, 2)]),
         grid,
@@ -514,6 +457,33 @@ mod tests {
         let older = scene(&[(rect(10.0, 16.0, 4, 6, 0.0), 4)]);
         let (_, found) = movers(&[&older, &prev, &last], grid(), &id, &params);
         assert!((found[0].shift.0 - 2.0).abs() < 1e-9, "{:?}", found[0]);
+    }
+
+    #[test]
+    fn an_object_entering_the_grid_gets_the_speed_of_its_front() {
+        // a car 12 cells long at 6 cells a frame: 3 then 9 of its columns in view
+        let prev = scene(&[(rect(10.0, -9.0, 4, 12, 0.0), 4)]);
+        let last = scene(&[(rect(10.0, -3.0, 4, 12, 0.0), 4)]);
+        let (_, found) = movers_of(&prev, &last);
+        assert_eq!(found.len(), 1);
+        assert!((found[0].shift.0 - 6.0).abs() < 0.5, "{:?}", found[0]);
+    }
+
+    #[test]
+    fn outline_noise_neither_spins_a_parked_car_nor_a_slow_one() {
+        let prev = scene(&[(rect(10.0, 10.0, 4, 10, 0.0), 4)]);
+        let turned = scene(&[(rect(10.0, 10.0, 4, 10, 0.12), 4)]);
+        assert!(movers_of(&prev, &turned).1.is_empty());
+        // 2 cells a frame turn at most 2 / 12.5 rad: a tighter turn than a car can drive
+        let turned = scene(&[(rect(10.0, 12.0, 4, 10, 0.4), 4)]);
+        let (_, found) = movers_of(&prev, &turned);
+        assert_eq!(found.len(), 1);
+        let most = found[0].shift.0.hypot(found[0].shift.1) / 12.5;
+        assert!(
+            found[0].turn > 0.0 && found[0].turn <= most + 1e-12,
+            "{:?}",
+            found[0]
+        );
     }
 
     #[test]

@@ -31,6 +31,7 @@ pub mod refine;
 pub mod scan;
 pub mod simd;
 pub mod threads;
+pub mod tracking;
 pub mod vmath;
 pub mod warp;
 

@@ -9,7 +9,7 @@ flicker, and labels at object borders are noisy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -62,6 +62,7 @@ class SceneData:
     mask_lidar: np.ndarray  # bool (T, X, Y, Z)
     mask_camera: np.ndarray  # bool (T, X, Y, Z)
     poses: np.ndarray  # float64 (T, 4, 4) ego-to-global
+    agents: list[Agent] = field(default_factory=list)  # the traffic, tracks in world metres
 
 
 @lru_cache(maxsize=4)
@@ -231,4 +232,4 @@ def make_scene(rng: np.random.Generator, frames: int, config: SynthConfig) -> Sc
         _border_noise(frame, config.border_noise, rng)
         semantics[t] = frame
         lidar[t], camera[t] = sensors.masks(frame)
-    return SceneData(semantics, lidar, camera, poses)
+    return SceneData(semantics, lidar, camera, poses, agents)

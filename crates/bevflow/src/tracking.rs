@@ -1,0 +1,293 @@
+//! Following the objects of a bird's-eye view from frame to frame: matching components after
+//! the ego motion, the step of an object between two frames (its centroid's, or the best
+//! overlap of its cells where the grid's border hides part of it), its turn, and the motion
+//! through a chain of steps.
+
+use crate::components::Component;
+use crate::grid::Grid;
+use crate::homography::{apply, Homography};
+use crate::instances::cell_of;
+
+/// A match back in time: the index of the component in the frame before, and the step.
+pub type Back = (usize, (f64, f64));
+
+/// The slope of the least-squares line through the positions that `steps` (latest first)
+/// link, one frame apart.
+pub fn least_squares_step(steps: &[(f64, f64)]) -> (f64, f64) {
+    // positions at t = 0, -1, ..., -k (latest first), from the steps between them
+    let mut positions = vec![(0.0, 0.0)];
+    for step in steps {
+        let &(u, v) = positions.last().unwrap_or(&(0.0, 0.0));
+        positions.push((u - step.0, v - step.1));
+    }
+    let k = positions.len() as f64;
+    let t_mean = -(k - 1.0) / 2.0;
+    let (mut num_u, mut num_v, mut den) = (0.0, 0.0, 0.0);
+    let mean = positions
+        .iter()
+        .fold((0.0, 0.0), |a, p| (a.0 + p.0 / k, a.1 + p.1 / k));
+    for (index, p) in positions.iter().enumerate() {
+        let dt = -(index as f64) - t_mean;
+        num_u += dt * (p.0 - mean.0);
+        num_v += dt * (p.1 - mean.1);
+        den += dt * dt;
+    }
+    (num_u / den, num_v / den)
+}
+
+/// One-to-one matches of the components `from` (mapped by `ego`) to `to`: `(distance, index
+/// in to, index in from, shift)`, nearest pairs first (ties by index: deterministic), of the
+/// same class, a size within a factor of 2 (unless one is [`cut_by_edge`]) and at most
+/// `max_speed` apart.
+pub fn matches(
+    from: &[Component],
+    to: &[Component],
+    ego: &Homography,
+    max_speed: f64,
+    grid: Grid,
+) -> Vec<(f64, usize, usize, (f64, f64))> {
+    let mut pairs = Vec::new();
+    for (j, b) in to.iter().enumerate() {
+        for (i, a) in from.iter().enumerate() {
+            let size_ratio = a.cells.max(b.cells) as f64 / a.cells.min(b.cells) as f64;
+            let cut = cut_by_edge(a, grid) || cut_by_edge(b, grid);
+            if a.class != b.class || (size_ratio > 2.0 && !cut) {
+                continue;
+            }
+            let Some(seen) = apply(ego, a.centroid.0, a.centroid.1) else {
+                continue;
+            };
+            let shift = (b.centroid.0 - seen.0, b.centroid.1 - seen.1);
+            let squared = shift.0 * shift.0 + shift.1 * shift.1; // no libm call per pair
+            if squared <= max_speed * max_speed {
+                pairs.push((squared.sqrt(), j, i, shift));
+            }
+        }
+    }
+    pairs.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
+    let (mut used_to, mut used_from) = (vec![false; to.len()], vec![false; from.len()]);
+    pairs.retain(|&(_, j, i, _)| {
+        let free = !used_to[j] && !used_from[i];
+        if free {
+            used_to[j] = true;
+            used_from[i] = true;
+        }
+        free
+    });
+    pairs
+}
+
+/// The yaw of `b` relative to `a` once the ego's turn is taken out, from the long axes of
+/// both (0 when either is too round to have one), wrapped to the nearer end of the axis and
+/// clamped to `max_turn`.
+pub fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn: f64) -> f64 {
+    let ((angle_a, long_a), (angle_b, long_b)) = (a.axis(), b.axis());
+    if long_a < 2.0 || long_b < 2.0 {
+        return 0.0;
+    }
+    let pi = std::f64::consts::PI;
+    let mut turn = angle_b - angle_a - ego_turn;
+    turn -= pi * (turn / pi).round(); // an axis has no head: angles are equal modulo pi
+    turn.clamp(-max_turn, max_turn)
+}
+
+/// Whether the component touches the border of the grid: part of the object may lie outside,
+/// and its centroid moves with the part in view rather than with the object.
+pub fn cut_by_edge(c: &Component, grid: Grid) -> bool {
+    let (u0, u1, v0, v1) = c.bounds;
+    u0 == 0 || v0 == 0 || u1 + 1 >= grid.y || v1 + 1 >= grid.x
+}
+
+/// How far, in cells, the search of [`overlap_step`] reaches around the centroids' step (a
+/// cut object's centroid moves by about half of what enters or leaves the view).
+pub const OVERLAP_REACH: isize = 4;
+
+/// One side of a match for [`overlap_step`]: a frame's component ids, the component's index
+/// and the component.
+pub type Side<'a> = (&'a [u32], usize, &'a Component);
+
+/// The step of an object from `a` (the frame before) to `b` (this frame) that best lays the
+/// two on each other within the view: for each integer step within [`OVERLAP_REACH`] of the
+/// centroids' step `guess`, the cells of either that the step (and `ego`) carries onto the
+/// other's, less those it carries inside the view but off the other object (cells carried out
+/// of view say nothing: the object may be there). Ties go to the step nearer to `guess`; the
+/// best is refined to a fraction of a cell by a parabola through its neighbours' scores
+/// along each axis. Works on a small raster of this frame around both: `a`'s cells carried
+/// forward by `ego` to the nearest cell, `b`'s cells, and which cells each frame sees.
+pub fn overlap_step(
+    a: Side,
+    b: Side,
+    ego: &Homography,
+    grid: Grid,
+    guess: (f64, f64),
+) -> (f64, f64) {
+    let Some(back) = ego.try_inverse() else {
+        return guess;
+    };
+    let cells_of = |(ids, id, c): Side| -> Vec<(f64, f64)> {
+        let (u0, u1, v0, v1) = c.bounds;
+        (v0..=v1)
+            .flat_map(|v| (u0..=u1).map(move |u| (u, v)))
+            .filter(|&(u, v)| ids[v * grid.y + u] == id as u32)
+            .map(|(u, v)| (u as f64, v as f64))
+            .collect()
+    };
+    let carried: Vec<(isize, isize)> = cells_of(a)
+        .into_iter()
+        .filter_map(|(u, v)| apply(ego, u, v))
+        .filter(|p| p.0.is_finite() && p.1.is_finite() && p.0.abs() < 1e6 && p.1.abs() < 1e6)
+        .map(|(u, v)| (u.round() as isize, v.round() as isize))
+        .collect();
+    let here: Vec<(isize, isize)> = cells_of(b)
+        .into_iter()
+        .map(|(u, v)| (u as isize, v as isize))
+        .collect();
+    let (gu, gv) = (guess.0.round() as isize, guess.1.round() as isize);
+    let reach = OVERLAP_REACH + 1;
+    // the raster: every cell that a step within reach can carry either set to
+    let moved_a = carried.iter().map(|&(u, v)| (u + gu, v + gv));
+    let moved_b = here.iter().map(|&(u, v)| (u - gu, v - gv));
+    let all = || {
+        carried
+            .iter()
+            .copied()
+            .chain(here.iter().copied())
+            .chain(moved_a.clone())
+            .chain(moved_b.clone())
+    };
+    let (Some(u_lo), Some(u_hi)) = (all().map(|p| p.0).min(), all().map(|p| p.0).max()) else {
+        return guess;
+    };
+    let (v_lo, v_hi) = (
+        all().map(|p| p.1).min().unwrap_or(0),
+        all().map(|p| p.1).max().unwrap_or(0),
+    );
+    let (u_lo, v_lo) = (u_lo - reach, v_lo - reach);
+    let (width, height) = (u_hi + reach - u_lo + 1, v_hi + reach - v_lo + 1);
+    // per cell, the vote of a cell carried onto it: +1 on the other object, -1 elsewhere in
+    // the other frame's view, 0 outside it
+    let index = |(u, v): (isize, isize)| (v - v_lo) * width + u - u_lo;
+    let mut onto_b = vec![0i8; (width * height) as usize];
+    let mut onto_a = onto_b.clone();
+    for (k, (to_b, to_a)) in onto_b.iter_mut().zip(onto_a.iter_mut()).enumerate() {
+        let (u, v) = (u_lo + k as isize % width, v_lo + k as isize / width);
+        if u >= 0 && v >= 0 && (u as usize) < grid.y && (v as usize) < grid.x {
+            *to_b = -1;
+        }
+        if cell_of(&back, u as f64, v as f64, grid).is_some() {
+            *to_a = -1;
+        }
+    }
+    let (carried, here) = (
+        carried.iter().map(|&p| index(p)).collect::<Vec<_>>(),
+        here.iter().map(|&p| index(p)).collect::<Vec<_>>(),
+    );
+    for &k in &carried {
+        onto_a[k as usize] = 1;
+    }
+    for &k in &here {
+        onto_b[k as usize] = 1;
+    }
+    let side = 2 * OVERLAP_REACH + 1;
+    let scores: Vec<i64> = (0..side * side)
+        .map(|k| {
+            let (du, dv) = (gu + k % side - OVERLAP_REACH, gv + k / side - OVERLAP_REACH);
+            let step = dv * width + du; // a step of the object is a constant step of index
+            let forward: i64 = carried
+                .iter()
+                .map(|&i| i64::from(onto_b[(i + step) as usize]))
+                .sum();
+            let backward: i64 = here
+                .iter()
+                .map(|&i| i64::from(onto_a[(i - step) as usize]))
+                .sum();
+            forward + backward
+        })
+        .collect();
+    let offset = |k: isize| (k % side - OVERLAP_REACH, k / side - OVERLAP_REACH);
+    let near = |k: isize| {
+        let (du, dv) = offset(k);
+        du * du + dv * dv
+    };
+    let best = (0..side * side)
+        .max_by(|&x, &y| {
+            scores[x as usize]
+                .cmp(&scores[y as usize])
+                .then(near(y).cmp(&near(x)))
+        })
+        .unwrap_or(side * side / 2);
+    let (bu, bv) = offset(best);
+    let at = |du: isize, dv: isize| {
+        let (u, v) = (bu + du, bv + dv);
+        let inside = u.abs() <= OVERLAP_REACH && v.abs() <= OVERLAP_REACH;
+        inside.then(|| scores[((v + OVERLAP_REACH) * side + u + OVERLAP_REACH) as usize] as f64)
+    };
+    let peak = |minus: Option<f64>, centre: f64, plus: Option<f64>| match (minus, plus) {
+        (Some(m), Some(p)) if m - 2.0 * centre + p < 0.0 => {
+            (0.5 * (m - p) / (m - 2.0 * centre + p)).clamp(-0.5, 0.5)
+        }
+        _ => 0.0,
+    };
+    let centre = scores[best as usize] as f64;
+    (
+        (gu + bu) as f64 + peak(at(-1, 0), centre, at(1, 0)),
+        (gv + bv) as f64 + peak(at(0, -1), centre, at(0, 1)),
+    )
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::components::{components, NONE};
+
+    /// Ids and components of a 20 x 30 map holding one car (class 4) over the columns
+    /// `u0..=u1` of the rows 8 to 11.
+    fn car(u0: usize, u1: usize) -> (Vec<u32>, Vec<Component>) {
+        let mut map = vec![NONE; 20 * 30];
+        for v in 8..=11 {
+            for u in u0..=u1 {
+                map[v * 30 + u] = 4;
+            }
+        }
+        components(&map, 20, 30)
+    }
+
+    #[test]
+    fn an_object_entering_the_grid_steps_by_what_is_in_view_not_its_centroid() {
+        let grid = Grid::new("map", 20, 30, 4).unwrap();
+        // a car 12 cells long, 3 cells a frame into view over the left border: 5 then 8 of
+        // its columns in view; their centroid moves 1.5 cells
+        let ((ids_a, a), (ids_b, b)) = (car(0, 4), car(0, 7));
+        let guess = (b[0].centroid.0 - a[0].centroid.0, 0.0);
+        assert!((guess.0 - 1.5).abs() < 1e-9);
+        let id = Homography::identity();
+        let step = overlap_step((&ids_a, 0, &a[0]), (&ids_b, 0, &b[0]), &id, grid, guess);
+        assert!(
+            (step.0 - 3.0).abs() < 0.3 && step.1.abs() < 1e-9,
+            "{step:?}"
+        );
+        // a step the object's cells agree with everywhere in view stays (a car in the middle)
+        let ((ids_a, a), (ids_b, b)) = (car(10, 15), car(13, 18));
+        let step = overlap_step(
+            (&ids_a, 0, &a[0]),
+            (&ids_b, 0, &b[0]),
+            &id,
+            grid,
+            (3.0, 0.0),
+        );
+        assert_eq!(step, (3.0, 0.0));
+    }
+
+    #[test]
+    fn an_object_cut_by_the_border_matches_whatever_its_size_in_view() {
+        let grid = Grid::new("map", 20, 30, 4).unwrap();
+        let id = Homography::identity();
+        let ((_, a), (_, b)) = (car(0, 2), car(0, 8)); // 3 then 9 columns in view
+        assert!(cut_by_edge(&a[0], grid) && cut_by_edge(&b[0], grid));
+        assert_eq!(matches(&a, &b, &id, 20.0, grid).len(), 1);
+        let ((_, a), (_, b)) = (car(10, 12), car(10, 18)); // in view: a 3-fold growth is another
+        assert!(!cut_by_edge(&a[0], grid));
+        assert!(matches(&a, &b, &id, 20.0, grid).is_empty());
+    }
+}
