@@ -11,11 +11,12 @@ world built here, unlike the generator: a straight road and a crossing street, t
 driving at 5 m/s, cars at 2 to 16 m/s, a car turning at a constant rate, crossing traffic,
 pedestrians crossing, a platoon of cars bumper to bumper and a van parked against a building.
 
-On the synthetic town a last row, ``bound``, is what no per-object forecast of this kind can
-beat: every object that moves at least a cell a frame, found without error in the last
-frame (the voxels of its box there) and carried by its true velocity of the last frame pair
-(the generator's tracks), composed with BEV flow's own ego motion; the rest is the plain
-warp of the last frame without those objects.
+On the synthetic town two more rows bound what a per-object forecast can reach: every object
+that moves at least a cell a frame, found without error in the last frame (the voxels of its
+box there, from the generator's tracks) and carried, composed with BEV flow's own ego motion,
+by its true velocity of the last frame pair (``bound-cv``: no forecast of constant velocity
+can beat it) or to its true future pose (``bound-future``: no forecast on BEV flow's ego
+motion can); the rest is the plain warp of the last frame without those objects.
 
     python benchmarks/bench_instances.py [--scenes 3] [--frames 14] [--grid 200 200 16]
 """
@@ -75,8 +76,9 @@ def planar(x: float, y: float, yaw: float) -> np.ndarray:
     return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
 
 
-def bound(scene: SceneData, last: int) -> np.ndarray:
-    """The ``bound`` forecast of the history ending at frame ``last`` (module docstring)."""
+def bound(scene: SceneData, last: int, future: bool) -> np.ndarray:
+    """The ``bound-future`` (else ``bound-cv``) forecast of the history ending at frame
+    ``last`` (module docstring)."""
     history = scene.semantics[last - 3 : last + 1].copy()
     grid = history.shape[1:]
     pose = scene.poses[last]
@@ -108,7 +110,8 @@ def bound(scene: SceneData, last: int) -> np.ndarray:
         pixels = np.stack([j, i, np.ones_like(i)]).astype(float)  # (u, v, 1)
         track = agent.track
         for k in range(1, STEPS + 1):
-            moved = planar(*(track[last] + k * (track[last] - track[last - 1])))
+            constant = track[last] + k * (track[last] - track[last - 1])
+            moved = planar(*(track[last + k] if future else constant))
             motion = np.linalg.inv(ego) @ moved @ np.linalg.inv(planar(*track[last])) @ ego
             h = np.linalg.matrix_power(pair, k) @ np.linalg.inv(to_metric) @ motion @ to_metric
             p = h @ pixels
@@ -127,7 +130,7 @@ def print_table(name: str, tables: dict[str, np.ndarray]) -> None:
     for method, table in tables.items():
         cells = [f"{v:.1f}" for v in table[:, 0]] + [f"{v:.1f}" for v in table[:, 1]]
         print(f"| {method} | " + " | ".join(cells) + " |")
-    for method in [m for m in ("instances", "bound") if m in tables]:
+    for method in [m for m in ("instances", "bound-cv", "bound-future") if m in tables]:
         ratio = tables[method][:, 0] / np.maximum(tables["last-pair"][:, 0], 1e-9)
         gain = tables[method][:, 0] - tables["last-pair"][:, 0]
         static = tables[method][:, 1] - tables["last-pair"][:, 1]
@@ -141,14 +144,14 @@ def print_table(name: str, tables: dict[str, np.ndarray]) -> None:
 def report(
     name: str,
     windows: list[tuple[np.ndarray, np.ndarray]],
-    bounds: list[np.ndarray] | None = None,
+    bounds: dict[str, list[np.ndarray]] | None = None,
 ) -> None:
     tables = {
         method: score([(h, f, forecast(method, h)) for h, f in windows])
         for method in ("copy", "last-pair", "instances")
     }
-    if bounds is not None:
-        tables["bound"] = score([(h, f, b) for (h, f), b in zip(windows, bounds, strict=True)])
+    for method, forecasts in (bounds or {}).items():
+        tables[method] = score([(h, f, b) for (h, f), b in zip(windows, forecasts, strict=True)])
     print_table(f"{name}: {len(windows)} windows", tables)
 
 
@@ -170,7 +173,11 @@ def main() -> None:
         windows = [
             (s.semantics[t - 3 : t + 1], s.semantics[t + 1 : t + 1 + STEPS]) for s, t in lasts
         ]
-        report(name, windows, [bound(s, t) for s, t in lasts])
+        bounds = {
+            f"bound-{kind}": [bound(s, t, kind == "future") for s, t in lasts]
+            for kind in ("cv", "future")
+        }
+        report(name, windows, bounds)
     sequences = [s for seed in range(args.scenes) for s in street_sequences(grid, 16, seed)]
     report("street world built here", sequences)
 
