@@ -181,7 +181,8 @@ def training_throughput(args: argparse.Namespace, threads: int) -> None:
     )
     print("| stage | samples/s | step s | loader samples/s (same data) |\n|---|---|---|---|")
     for stage in ("tokenizer", "predictor", "fusion"):
-        rates = [r["samples_per_s"] for r in log if r["stage"] == stage and r["split"] == "train"]
+        train = [r for r in log if r["stage"] == stage and r.get("split") == "train"]
+        rates = [r["samples_per_s"] for r in train]
         rate = statistics.median(rates[1:] or rates)
         print(f"| {stage} | {rate:.2f} | {cfg.train.batch_size / rate:.2f} | {loader_rate:.1f} |")
 

@@ -43,7 +43,10 @@ def test_predictor_trains_under_autocast(aligned: bool) -> None:
 def test_fusion_trains_under_autocast() -> None:
     torch.manual_seed(0)
     fusion = QualityFusion(
-        dataclasses.replace(FusionConfig.tiny(), quality_inputs=False, trust_floor=0.0), heights=16
+        dataclasses.replace(
+            FusionConfig.tiny(), quality_inputs=False, trust_floor=0.0, trust_floor_margin=None
+        ),
+        heights=16,
     )
     gen = torch.Generator().manual_seed(1)
     bev = torch.randint(0, 18, (1, 2, 8, 8, 16), generator=gen)

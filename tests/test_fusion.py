@@ -11,7 +11,12 @@ import torch.nn.functional as F
 
 from fsfnet.errors import InputError
 from fsfnet.losses import lovasz_softmax
-from fsfnet.models.fusion import FusionConfig, QualityFusion, class_weight_ranks
+from fsfnet.models.fusion import (
+    FusionConfig,
+    QualityFusion,
+    class_weight_ranks,
+    window_reconstruction,
+)
 
 C = 18
 
@@ -20,7 +25,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # The tiny sizes with the paper's inputs (no trust maps), as most tests here feed the fusion.
-PAPER_INPUTS = dataclasses.replace(FusionConfig.tiny(), quality_inputs=False, trust_floor=0.0)
+PAPER_INPUTS = dataclasses.replace(
+    FusionConfig.tiny(), quality_inputs=False, trust_floor=0.0, trust_floor_margin=None
+)
 
 
 def _inputs(
@@ -297,3 +304,19 @@ def test_an_untrusted_window_keeps_bev_flow_where_it_saw_inside_the_grid() -> No
     assert bool((trained.argmax(dim=2) == 11).all())
     with pytest.raises(InputError, match=r"trust_floor needs fusion\.quality_inputs"):
         dataclasses.replace(PAPER_INPUTS, trust_floor=0.5)
+    with pytest.raises(InputError, match=r"trust_floor_margin needs fusion\.quality_inputs"):
+        dataclasses.replace(PAPER_INPUTS, trust_floor_margin=0.01)
+    with pytest.raises(InputError, match=r"trust_floor_margin must be in \[0, 1\]"):
+        dataclasses.replace(PAPER_INPUTS, quality_inputs=True, trust_floor_margin=-0.1)
+
+
+def test_a_windows_reconstruction_is_the_mean_over_the_columns_its_frames_saw() -> None:
+    quality = torch.zeros(2, 2, 2, 2, 2)  # two windows of two frames, 2 x 2 columns
+    quality[0, 0, 0, 0] = 1.0  # window 0, frame 0: the first row of columns seen
+    quality[0, 0, 1] = torch.tensor([[0.9, 0.7], [0.1, 0.1]])
+    quality[0, 1, 0, 1, 1] = 1.0  # frame 1: one column seen
+    quality[0, 1, 1, 1, 1] = 0.5
+    quality[1, :, 1] = 0.3  # window 1 reconstructs, but its warp saw no column
+    recon, seen = window_reconstruction(quality)
+    torch.testing.assert_close(recon, torch.tensor([(0.9 + 0.7 + 0.5) / 3, 0.0]))
+    assert seen.tolist() == [True, False]

@@ -85,8 +85,8 @@ def _same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
 def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
     log = _log(trained)
     for stage in ("tokenizer", "predictor", "fusion"):
-        train = [r for r in log if r["stage"] == stage and r["split"] == "train"]
-        val = [r for r in log if r["stage"] == stage and r["split"] == "val"]
+        train = [r for r in log if r["stage"] == stage and r.get("split") == "train"]
+        val = [r for r in log if r["stage"] == stage and r.get("split") == "val"]
         assert [r["step"] for r in train] == [1, 2]
         assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train)
         # every epoch; the predictor and the fusion also score their starting point (copying
@@ -99,7 +99,7 @@ def test_all_stages_train_log_and_checkpoint(trained: Path) -> None:
         config = FSFNetConfig.from_dict(payload["config"])
         assert config.data == _config().data and config.tokenizer == _config().tokenizer
         assert config.train.fusion.steps == 2
-    fusion_val = next(r for r in log if r["stage"] == "fusion" and r["split"] == "val")
+    fusion_val = next(r for r in log if r["stage"] == "fusion" and r.get("split") == "val")
     assert {"bevflow_miou", "vq_miou", "planning_l2"} <= fusion_val.keys()
 
 
@@ -458,3 +458,50 @@ def test_fusion_with_trust_maps_trains_and_reads_what_inference_computes(
         torch.testing.assert_close(quality, expected, atol=1e-3, rtol=0)  # cached as float16
     labels = model.forecast(batch["history"].numpy())
     assert labels.shape == (1, 4, *GRID)
+
+
+def test_the_fusion_stage_sets_its_trust_floor_from_the_training_windows(
+    trained: Path, dataset: Path
+) -> None:
+    model = FSFNet.load(trained / "fusion" / "best.pt", "cpu")
+    margin = model.cfg.fusion.trust_floor_margin
+    assert margin == 0.01  # the tiny preset's
+    windows = OccWindows(dataset, "train", grid=GRID)
+    lowest = 1.0
+    for i in range(len(windows)):
+        _, quality = model.vq_forecast_with_quality(torch.from_numpy(windows[i]["history"])[None])
+        assert quality is not None
+        q = quality[0].numpy()  # (F, 2, X, Y)
+        covered = q[:, 0] > 0.5
+        lowest = min(lowest, float((q[:, 1] * covered).sum() / covered.sum()))
+    floor = model.cfg.fusion.trust_floor
+    assert floor == pytest.approx(lowest - margin, abs=2e-3)  # maps cached as float16
+    derived = [r for r in _log(trained) if r.get("event") == "derived"]
+    assert [r["fusion.trust_floor"] for r in derived] == [floor]
+
+
+def test_validation_forecasts_an_untrusted_window_as_inference_does(
+    trained: Path, dataset: Path
+) -> None:
+    from fsfnet.data.loader import collate
+    from fsfnet.metrics import OccupancyMetrics
+    from fsfnet.train.stages import FusionStage
+
+    model = FSFNet.load(trained / "fusion" / "best.pt", "cpu")
+    model.cfg.fusion.trust_floor = 1.0  # every window untrusted: BEV flow and the band fill
+    windows = OccWindows(dataset, "val", grid=GRID)
+    batch = collate([windows[i] for i in range(len(windows))])
+    # the ego of these scenes stands still: a history that drives 2 cells a frame instead,
+    # so that the forecast has a band entering the grid
+    still = batch["history"][:, :1].clone()
+    moving = torch.full_like(batch["history"], 17)
+    for t in range(moving.shape[1]):
+        moving[:, t, : GRID[0] - 2 * t] = still[:, 0, 2 * t :]
+    batch["history"] = moving
+    stage = FusionStage(model, torch.device("cpu"))
+    with torch.no_grad():  # as the trainer validates
+        scores = stage.validate(stage.module.eval(), [batch])
+    metrics = OccupancyMetrics(horizons=4)
+    metrics.update(torch.from_numpy(model.forecast(batch["history"].numpy())), batch["future"])
+    expected = np.mean([h.miou for h in metrics.compute().horizons])
+    assert scores["miou"] == pytest.approx(expected, abs=1e-6)

@@ -82,9 +82,13 @@ class FusionConfig:
     # it cannot forecast it either: there the fusion keeps BEV flow's label in every covered
     # column, and FSFNet.forecast fills the band entering the grid (which BEV flow cannot
     # know) with the last frame's own columns there, Copy-Paste's guess, not a learned one.
-    # At inference (eval mode) only: training sees every window. The tiny preset's 0.885 is
-    # the lowest window of the demo's training world (0.896; median 0.953) less 0.01. 0: off.
+    # At inference (eval mode) only: training sees every window. 0: off.
     trust_floor: float = 0.0
+    # With a margin, the fusion stage sets trust_floor before it trains, to the lowest
+    # training window's reconstruction less the margin (the world the model was trained on
+    # is one it codes; a user's data may code better or worse than the synthetic town). The
+    # checkpoint's config records the floor it set. None: trust_floor as given.
+    trust_floor_margin: float | None = None
 
     def __post_init__(self) -> None:
         if len(self.channels) != 5:
@@ -93,6 +97,13 @@ class FusionConfig:
             raise InputError(f"fusion.trust_floor must be in [0, 1], got {self.trust_floor}")
         if self.trust_floor > 0 and not self.quality_inputs:
             raise InputError("fusion.trust_floor needs fusion.quality_inputs (the trust maps)")
+        if self.trust_floor_margin is not None:
+            if not 0 <= self.trust_floor_margin <= 1:
+                raise InputError(
+                    f"fusion.trust_floor_margin must be in [0, 1], got {self.trust_floor_margin}"
+                )
+            if not self.quality_inputs:
+                raise InputError("fusion.trust_floor_margin needs fusion.quality_inputs")
         if self.bev_motion not in BEV_MOTIONS:
             raise InputError(
                 f"fusion.bev_motion must be one of {BEV_MOTIONS}, got {self.bev_motion!r}"
@@ -113,8 +124,21 @@ class FusionConfig:
             skip_scale=1.0,
             lovasz_voxels=32_768,
             quality_inputs=True,
+            # the floor the demo's training world calibrates to (its lowest window 0.896 less
+            # the margin), the value a model built without training starts with
             trust_floor=0.885,
+            trust_floor_margin=0.01,
         )
+
+
+def window_reconstruction(quality: Tensor) -> tuple[Tensor, Tensor]:
+    """Per window of trust maps ``quality`` (B, F, 2, X, Y): the mean reconstruction (map 1)
+    over the columns the BEV-flow warp saw (map 0 > 0.5) of all its frames, 0 where it saw
+    none, and whether it saw any; (B,) each."""
+    covered = quality[:, :, 0] > 0.5  # (B, F, X, Y)
+    seen = covered.sum((1, 2, 3))
+    recon = (quality[:, :, 1] * covered).sum((1, 2, 3)) / seen.clamp(min=1)
+    return recon, seen > 0
 
 
 BEV_MOTIONS = ("last-pair", "constant-velocity", "instances")
@@ -395,9 +419,7 @@ class QualityFusion(nn.Module):
         verdict: a late frame of a fast window covers a sliver at the grid's edge, or
         nothing, and would be judged on that alone.)"""
         covered = trust[:, 0] > 0.5  # (N, X, Y), N = windows x frames
-        per_window = (-1, frames, *covered.shape[1:])  # (B, F, X, Y)
-        seen = covered.reshape(per_window).sum((1, 2, 3)).clamp(min=1)
-        recon = (trust[:, 1] * covered).reshape(per_window).sum((1, 2, 3)) / seen  # (B,)
+        recon, _ = window_reconstruction(trust.reshape(-1, frames, *trust.shape[1:]))  # (B,)
         untrusted = (recon < self.cfg.trust_floor).repeat_interleave(frames)[:, None, None]
         if not bool(untrusted.any()):
             return logits

@@ -18,9 +18,12 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch import nn
+from tqdm import tqdm
 
 from fsfnet.metrics import OccupancyMetrics
+from fsfnet.models.fusion import window_reconstruction
 from fsfnet.train.low_trust import WindowKey, low_trust_world
 from fsfnet.train.trainer import Stage
 
@@ -96,8 +99,11 @@ class FusionStep(nn.Module):
         history_traj: torch.Tensor,
         target_traj: torch.Tensor,
         quality: torch.Tensor | None = None,
+        band_fill: torch.Tensor | None = None,
     ) -> tuple[tuple[Any, torch.Tensor], dict[str, torch.Tensor]]:
-        fused, fusion_losses = self.fusion(bev_labels, vq_probs, target, quality=quality)
+        fused, fusion_losses = self.fusion(
+            bev_labels, vq_probs, target, quality=quality, band_fill=band_fill
+        )
         features = fused.features.detach() if self.planning_detach else fused.features
         traj, planning_losses = self.planning(features, history_traj, target_traj)
         losses = {f"fusion_{k}": v for k, v in fusion_losses.items() if k != "loss"}
@@ -389,6 +395,17 @@ class FusionStage(Stage):
         (B, F, 18, X, Y, Z) and the trust maps (B, F, 2, X, Y) or None. What
         ``FSFNet.fusion_latents`` gives is cached per window (the ``low`` rows, relabelled,
         in a cache of their own), so a window seen again only pays for the decoding."""
+        entries = self._vq_entries(batch, history, low)
+        latents = _stacked([e[0] for e in entries], self.device)
+        probs = self.model.fusion_probs(latents, history)
+        quality = _stacked([e[1] for e in entries], self.device)
+        return probs, None if quality is None else quality.float()
+
+    @torch.no_grad()
+    def _vq_entries(
+        self, batch: dict[str, Any], history: torch.Tensor, low: list[int]
+    ) -> list[VQEntry]:
+        """Every row's cached ``FSFNet.fusion_latents`` (latents, trust maps)."""
 
         def compute(rows: list[int]) -> list[VQEntry]:
             latents, quality = self.model.fusion_latents(history[rows])
@@ -402,11 +419,30 @@ class FusionStage(Stage):
                 for j in range(len(rows))
             ]
 
-        entries = self._cached(batch, compute, low, self._vq, self._vq_low)
-        latents = _stacked([e[0] for e in entries], self.device)
-        probs = self.model.fusion_probs(latents, history)
-        quality = _stacked([e[1] for e in entries], self.device)
-        return probs, None if quality is None else quality.float()
+        return self._cached(batch, compute, low, self._vq, self._vq_low)
+
+    @torch.no_grad()
+    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> dict[str, Any]:
+        """With ``fusion.trust_floor_margin``: the trust floor from the training windows'
+        reconstruction (their trust maps, cached for training), set on the fusion and returned
+        as ``{"fusion.trust_floor": ...}`` for the checkpoints' config."""
+        cfg = self.fusion.cfg
+        if cfg.trust_floor_margin is None:
+            return {}
+        lowest = torch.tensor(float("inf"))
+        for batch in tqdm(train_loader, desc="trust floor", unit="batch", disable=None):
+            entries = self._vq_entries(batch, _labels(batch, "history", self.device), [])
+            quality = torch.stack([e[1] for e in entries if e[1] is not None]).float()
+            recon, seen = window_reconstruction(quality)
+            if bool(seen.any()):
+                lowest = torch.minimum(lowest, recon[seen].min())
+        if dist.is_available() and dist.is_initialized():  # every rank saw a share
+            lowest = lowest.to(self.device)
+            dist.all_reduce(lowest, op=dist.ReduceOp.MIN)
+        if not bool(torch.isfinite(lowest)):
+            return {}  # no window the warp saw: keep the configured floor
+        cfg.trust_floor = round(max(0.0, float(lowest) - cfg.trust_floor_margin), 4)
+        return {"fusion.trust_floor": cfg.trust_floor}
 
     @staticmethod
     def _cached(
@@ -470,6 +506,9 @@ class FusionStage(Stage):
         l2: list[float] = []
         for batch in batches:
             inputs = self._inputs(batch, low_trust=False)
+            if self.fusion.cfg.trust_floor > 0:  # as FSFNet.forecast fills an untrusted band
+                history = _labels(batch, "history", self.device)
+                inputs["band_fill"] = history[:, -1:].expand_as(inputs["bev_labels"])
             (fused, traj), loss = module(**inputs)
             losses.append(float(loss["loss"]))
             l2.append(float((traj.float() - inputs["target_traj"]).norm(dim=-1).mean()))

@@ -59,6 +59,11 @@ class Stage:
     def begin(self) -> None:
         """Called once when a run of the stage starts afresh (not when it resumes)."""
 
+    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> dict[str, Any]:
+        """Called before the stage's first step of every run, fresh or resumed: settings it
+        derives from the training data, as dotted config keys and values (none by default)."""
+        return {}
+
     score_name = "miou"  # names the rule of :meth:`score` in checkpoints
 
     def score(self, metrics: dict[str, float]) -> float | None:
@@ -201,6 +206,21 @@ class Trainer:
         self.best_score: float | None = None
 
     # -- public ---------------------------------------------------------------------------
+
+    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> None:
+        """The stage's look at the training data (:meth:`Stage.prepare`): what it derives is
+        logged and written into the config its checkpoints carry."""
+        derived = self.stage.prepare(train_loader)
+        for key, value in derived.items():
+            *parents, leaf = key.split(".")
+            section = self.config
+            for name in parents:
+                section = section[name]
+            section[leaf] = value
+        if derived:
+            self.log.write(
+                {"stage": self.stage.name, "event": "derived", "step": self.step, **derived}
+            )
 
     def resume(self, path: Path, payload: dict[str, Any] | None = None) -> None:
         """Continue from a checkpoint of this stage: weights, optimizer, schedule, counters
