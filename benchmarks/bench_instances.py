@@ -86,6 +86,8 @@ def bound(scene: SceneData, last: int, future: bool) -> np.ndarray:
     centres = [(np.arange(n) + 0.5 - n / 2) * VOXEL_SIZE for n in grid[:2]]  # metres, ego frame
     x, y = np.meshgrid(*centres, indexing="ij")
     world = np.einsum("ij,jab->iab", ego, np.stack([x, y, np.ones_like(x)]))
+    # BEV flow's ego motion, for the objects and the rest alike (estimated before the objects
+    # are lifted out, as the other rows see the history)
     pair, _ = bevflow.estimate_homography(*bevflow.height_map(history[-2:]))
     movers = []
     for agent in scene.agents:
@@ -101,7 +103,7 @@ def bound(scene: SceneData, last: int, future: bool) -> np.ndarray:
         if voxels.any():
             movers.append((agent, voxels))
             history[-1][voxels] = FREE
-    out = bevflow.forecast(history, STEPS, motion="last-pair")
+    out = bevflow.forecast(history, STEPS, ego_motion=np.repeat(pair[None], STEPS, 0))
     to_metric = np.array(
         [[0.0, VOXEL_SIZE, centres[0][0]], [VOXEL_SIZE, 0.0, centres[1][0]], [0, 0, 1]]
     )

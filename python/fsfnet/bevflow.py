@@ -239,8 +239,11 @@ def forecast(
             kept constant) composed with ``H``. Objects are 8-connected components of one
             class in the bird's-eye view, matched after ego compensation within 20 cells per
             frame (8 m at 0.4 m voxels, 16 m/s at 2 Hz: a farther match is not the same
-            object), a factor of 2 in size and the same class; turns are capped at 0.5 rad
-            per frame. Objects that match nothing or move less than a cell per frame stay with the
+            object), a factor of 2 in size (any, for an object cut by the grid's border,
+            whose step is then the best overlap of its outlines rather than its centroid's)
+            and the same class; turns are capped at 0.5 rad per frame and at the step over
+            12.5 cells (a 5 m turning radius). Objects that match nothing or move less than a
+            cell per frame stay with the
             ego motion; the cells a mover leaves take what the previous frame saw there, or
             become free. Needs T >= 2 even with ``ego_motion``.
         ego_motion: known future ego motion used instead of the estimate: ``steps``

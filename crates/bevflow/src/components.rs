@@ -232,6 +232,14 @@ mod tests {
         );
         let plain: Vec<u8> = vol.chunks_exact(16).map(highest_movable).collect();
         assert_eq!(fast, plain);
+        // columns of 16 with no movable voxel, and one with one at the bottom only
+        let mut vol = [
+            11u8, 17, 0, 1, 8, 12, 13, 14, 15, 16, 17, 17, 17, 17, 17, 17,
+        ]
+        .repeat(3);
+        vol[16] = 9;
+        let grid = Grid { x: 1, y: 3, z: 16 };
+        assert_eq!(movable_map(&vol, grid), vec![NONE, 9, NONE]);
         let grid = Grid::new("vol", 1, 3, 4).unwrap_or(Grid { x: 1, y: 3, z: 4 });
         let vol = [11, 4, 4, 17, 11, 17, 17, 17, 11, 7, 10, 17];
         assert_eq!(movable_map(&vol, grid), vec![4, NONE, 10]);

@@ -31,7 +31,7 @@ pub mod refine;
 pub mod scan;
 pub mod simd;
 pub mod threads;
-pub mod tracking;
+mod tracking;
 pub mod vmath;
 pub mod warp;
 

@@ -9,11 +9,11 @@ use crate::homography::{apply, Homography};
 use crate::instances::cell_of;
 
 /// A match back in time: the index of the component in the frame before, and the step.
-pub type Back = (usize, (f64, f64));
+pub(crate) type Back = (usize, (f64, f64));
 
 /// The slope of the least-squares line through the positions that `steps` (latest first)
 /// link, one frame apart.
-pub fn least_squares_step(steps: &[(f64, f64)]) -> (f64, f64) {
+pub(crate) fn least_squares_step(steps: &[(f64, f64)]) -> (f64, f64) {
     // positions at t = 0, -1, ..., -k (latest first), from the steps between them
     let mut positions = vec![(0.0, 0.0)];
     for step in steps {
@@ -39,7 +39,7 @@ pub fn least_squares_step(steps: &[(f64, f64)]) -> (f64, f64) {
 /// in to, index in from, shift)`, nearest pairs first (ties by index: deterministic), of the
 /// same class, a size within a factor of 2 (unless one is [`cut_by_edge`]) and at most
 /// `max_speed` apart.
-pub fn matches(
+pub(crate) fn matches(
     from: &[Component],
     to: &[Component],
     ego: &Homography,
@@ -80,7 +80,7 @@ pub fn matches(
 /// The yaw of `b` relative to `a` once the ego's turn is taken out, from the long axes of
 /// both (0 when either is too round to have one), wrapped to the nearer end of the axis and
 /// clamped to `max_turn`.
-pub fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn: f64) -> f64 {
+pub(crate) fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn: f64) -> f64 {
     let ((angle_a, long_a), (angle_b, long_b)) = (a.axis(), b.axis());
     if long_a < 2.0 || long_b < 2.0 {
         return 0.0;
@@ -93,28 +93,30 @@ pub fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn: f64) 
 
 /// Whether the component touches the border of the grid: part of the object may lie outside,
 /// and its centroid moves with the part in view rather than with the object.
-pub fn cut_by_edge(c: &Component, grid: Grid) -> bool {
+pub(crate) fn cut_by_edge(c: &Component, grid: Grid) -> bool {
     let (u0, u1, v0, v1) = c.bounds;
     u0 == 0 || v0 == 0 || u1 + 1 >= grid.y || v1 + 1 >= grid.x
 }
 
-/// How far, in cells, the search of [`overlap_step`] reaches around the centroids' step (a
-/// cut object's centroid moves by about half of what enters or leaves the view).
-pub const OVERLAP_REACH: isize = 4;
+/// How far, in cells, the search of [`overlap_step`] reaches beyond the steps it expects.
+pub(crate) const OVERLAP_MARGIN: f64 = 2.0;
 
 /// One side of a match for [`overlap_step`]: a frame's component ids, the component's index
 /// and the component.
-pub type Side<'a> = (&'a [u32], usize, &'a Component);
+pub(crate) type Side<'a> = (&'a [u32], usize, &'a Component);
 
 /// The step of an object from `a` (the frame before) to `b` (this frame) that best lays the
-/// two on each other within the view: for each integer step within [`OVERLAP_REACH`] of the
-/// centroids' step `guess`, the cells of either that the step (and `ego`) carries onto the
-/// other's, less those it carries inside the view but off the other object (cells carried out
-/// of view say nothing: the object may be there). Ties go to the step nearer to `guess`; the
-/// best is refined to a fraction of a cell by a parabola through its neighbours' scores
-/// along each axis. Works on a small raster of this frame around both: `a`'s cells carried
-/// forward by `ego` to the nearest cell, `b`'s cells, and which cells each frame sees.
-pub fn overlap_step(
+/// two on each other within the view. The centroids' step `guess` of an object cut by the
+/// border moves with the part in view: from half the object's step (a car entering or
+/// leaving the view) to all of it, so the integer steps searched lie within
+/// [`OVERLAP_MARGIN`] of the segment from half of `guess` (outline noise) to twice `guess`. A step scores the cells
+/// of either that it (and `ego`) carries onto the other's, less those it carries inside the
+/// view but off the other object (cells carried out of view say nothing: the object may be
+/// there). Ties go to the step nearer to `guess`; the best is refined to a fraction of a cell
+/// by a parabola through its neighbours' scores along each axis. Works on a small raster of
+/// this frame around both: `a`'s cells carried forward by `ego` to the nearest cell, `b`'s
+/// cells, and which cells each frame sees.
+pub(crate) fn overlap_step(
     a: Side,
     b: Side,
     ego: &Homography,
@@ -124,6 +126,9 @@ pub fn overlap_step(
     let Some(back) = ego.try_inverse() else {
         return guess;
     };
+    if !(guess.0.is_finite() && guess.1.is_finite()) {
+        return guess;
+    }
     let cells_of = |(ids, id, c): Side| -> Vec<(f64, f64)> {
         let (u0, u1, v0, v1) = c.bounds;
         (v0..=v1)
@@ -132,38 +137,55 @@ pub fn overlap_step(
             .map(|(u, v)| (u as f64, v as f64))
             .collect()
     };
+    let limit = 4.0 * (grid.x + grid.y) as f64; // far outside the grid: no overlap there
     let carried: Vec<(isize, isize)> = cells_of(a)
         .into_iter()
         .filter_map(|(u, v)| apply(ego, u, v))
-        .filter(|p| p.0.is_finite() && p.1.is_finite() && p.0.abs() < 1e6 && p.1.abs() < 1e6)
+        .filter(|p| p.0.abs() < limit && p.1.abs() < limit) // false for NaN too
         .map(|(u, v)| (u.round() as isize, v.round() as isize))
         .collect();
     let here: Vec<(isize, isize)> = cells_of(b)
         .into_iter()
         .map(|(u, v)| (u as isize, v as isize))
         .collect();
-    let (gu, gv) = (guess.0.round() as isize, guess.1.round() as isize);
-    let reach = OVERLAP_REACH + 1;
-    // the raster: every cell that a step within reach can carry either set to
-    let moved_a = carried.iter().map(|&(u, v)| (u + gu, v + gv));
-    let moved_b = here.iter().map(|&(u, v)| (u - gu, v - gv));
-    let all = || {
-        carried
-            .iter()
-            .copied()
-            .chain(here.iter().copied())
-            .chain(moved_a.clone())
-            .chain(moved_b.clone())
+    // the steps searched: a box around the segment, less its corners far from the segment
+    let axis = |g: f64| {
+        let (lo, hi) = ((0.5 * g).min(2.0 * g), (0.5 * g).max(2.0 * g));
+        (
+            (lo - OVERLAP_MARGIN).floor() as isize,
+            (hi + OVERLAP_MARGIN).ceil() as isize,
+        )
     };
-    let (Some(u_lo), Some(u_hi)) = (all().map(|p| p.0).min(), all().map(|p| p.0).max()) else {
+    let ((su0, su1), (sv0, sv1)) = (axis(guess.0), axis(guess.1));
+    let (box_w, box_h) = (su1 - su0 + 1, sv1 - sv0 + 1);
+    let from_segment = |du: isize, dv: isize| {
+        // from half the guess to twice it: (0.5 + 1.5 t) guess, t in [0, 1]
+        let (pu, pv) = (du as f64 - 0.5 * guess.0, dv as f64 - 0.5 * guess.1);
+        let (su, sv) = (1.5 * guess.0, 1.5 * guess.1);
+        let length = su * su + sv * sv;
+        let t = if length > 0.0 {
+            ((pu * su + pv * sv) / length).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        (pu - t * su).hypot(pv - t * sv)
+    };
+    // the raster: every cell that a searched step can carry either set to
+    let range = |cells: &[(isize, isize)], pick: fn(&(isize, isize)) -> isize| {
+        let lo = cells.iter().map(pick).min();
+        lo.zip(cells.iter().map(pick).max())
+    };
+    let (Some((au0, au1)), Some((av0, av1)), Some((bu0, bu1)), Some((bv0, bv1))) = (
+        range(&carried, |p| p.0),
+        range(&carried, |p| p.1),
+        range(&here, |p| p.0),
+        range(&here, |p| p.1),
+    ) else {
         return guess;
     };
-    let (v_lo, v_hi) = (
-        all().map(|p| p.1).min().unwrap_or(0),
-        all().map(|p| p.1).max().unwrap_or(0),
-    );
-    let (u_lo, v_lo) = (u_lo - reach, v_lo - reach);
-    let (width, height) = (u_hi + reach - u_lo + 1, v_hi + reach - v_lo + 1);
+    let (u_lo, u_hi) = ((au0 + su0).min(bu0 - su1), (au1 + su1).max(bu1 - su0));
+    let (v_lo, v_hi) = ((av0 + sv0).min(bv0 - sv1), (av1 + sv1).max(bv1 - sv0));
+    let (width, height) = (u_hi - u_lo + 1, v_hi - v_lo + 1);
     // per cell, the vote of a cell carried onto it: +1 on the other object, -1 elsewhere in
     // the other frame's view, 0 outside it
     let index = |(u, v): (isize, isize)| (v - v_lo) * width + u - u_lo;
@@ -188,10 +210,12 @@ pub fn overlap_step(
     for &k in &here {
         onto_b[k as usize] = 1;
     }
-    let side = 2 * OVERLAP_REACH + 1;
-    let scores: Vec<i64> = (0..side * side)
+    let scores: Vec<Option<i64>> = (0..box_w * box_h)
         .map(|k| {
-            let (du, dv) = (gu + k % side - OVERLAP_REACH, gv + k / side - OVERLAP_REACH);
+            let (du, dv) = (su0 + k % box_w, sv0 + k / box_w);
+            if from_segment(du, dv) > OVERLAP_MARGIN {
+                return None;
+            }
             let step = dv * width + du; // a step of the object is a constant step of index
             let forward: i64 = carried
                 .iter()
@@ -201,26 +225,32 @@ pub fn overlap_step(
                 .iter()
                 .map(|&i| i64::from(onto_a[(i - step) as usize]))
                 .sum();
-            forward + backward
+            Some(forward + backward)
         })
         .collect();
-    let offset = |k: isize| (k % side - OVERLAP_REACH, k / side - OVERLAP_REACH);
+    let step_of = |k: isize| (su0 + k % box_w, sv0 + k / box_w);
     let near = |k: isize| {
-        let (du, dv) = offset(k);
-        du * du + dv * dv
+        let (du, dv) = step_of(k);
+        (du as f64 - guess.0).hypot(dv as f64 - guess.1)
     };
-    let best = (0..side * side)
+    let Some(best) = (0..box_w * box_h)
+        .filter(|&k| scores[k as usize].is_some())
         .max_by(|&x, &y| {
             scores[x as usize]
                 .cmp(&scores[y as usize])
-                .then(near(y).cmp(&near(x)))
+                .then(near(y).total_cmp(&near(x)))
         })
-        .unwrap_or(side * side / 2);
-    let (bu, bv) = offset(best);
+    else {
+        return guess;
+    };
+    let (bu, bv) = step_of(best);
     let at = |du: isize, dv: isize| {
-        let (u, v) = (bu + du, bv + dv);
-        let inside = u.abs() <= OVERLAP_REACH && v.abs() <= OVERLAP_REACH;
-        inside.then(|| scores[((v + OVERLAP_REACH) * side + u + OVERLAP_REACH) as usize] as f64)
+        let (u, v) = (bu + du - su0, bv + dv - sv0);
+        let inside = (0..box_w).contains(&u) && (0..box_h).contains(&v);
+        inside
+            .then(|| scores[(v * box_w + u) as usize])
+            .flatten()
+            .map(|s| s as f64)
     };
     let peak = |minus: Option<f64>, centre: f64, plus: Option<f64>| match (minus, plus) {
         (Some(m), Some(p)) if m - 2.0 * centre + p < 0.0 => {
@@ -228,10 +258,10 @@ pub fn overlap_step(
         }
         _ => 0.0,
     };
-    let centre = scores[best as usize] as f64;
+    let centre = at(0, 0).unwrap_or(0.0);
     (
-        (gu + bu) as f64 + peak(at(-1, 0), centre, at(1, 0)),
-        (gv + bv) as f64 + peak(at(0, -1), centre, at(0, 1)),
+        bu as f64 + peak(at(-1, 0), centre, at(1, 0)),
+        bv as f64 + peak(at(0, -1), centre, at(0, 1)),
     )
 }
 
@@ -265,6 +295,19 @@ mod tests {
         let step = overlap_step((&ids_a, 0, &a[0]), (&ids_b, 0, &b[0]), &id, grid, guess);
         assert!(
             (step.0 - 3.0).abs() < 0.3 && step.1.abs() < 1e-9,
+            "{step:?}"
+        );
+        // a bus at 14 cells a frame: 7 then 21 columns in view, the centroid 7 cells on
+        let ((ids_a, a), (ids_b, b)) = (car(0, 6), car(0, 20));
+        let step = overlap_step(
+            (&ids_a, 0, &a[0]),
+            (&ids_b, 0, &b[0]),
+            &id,
+            grid,
+            (7.0, 0.0),
+        );
+        assert!(
+            (step.0 - 14.0).abs() < 0.3 && step.1.abs() < 1e-9,
             "{step:?}"
         );
         // a step the object's cells agree with everywhere in view stays (a car in the middle)

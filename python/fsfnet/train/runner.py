@@ -126,7 +126,7 @@ def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, 
     try:
         for stage_name in run.stages:
             trainer = _stage_trainer(cfg, run, stage_name, ctx, log)
-            trainer.prepare(train_loader)
+            trainer.prepare(train_set)
             limit = (run.time_limits or {}).get(stage_name)
             results[stage_name] = trainer.fit(train_loader, val_loader, time_limit_s=limit)
     except BaseException:

@@ -20,8 +20,10 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.utils.data import Dataset
 from tqdm import tqdm
 
+from fsfnet.data.loader import collate
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.fusion import window_reconstruction
 from fsfnet.train.low_trust import WindowKey, low_trust_world
@@ -422,21 +424,29 @@ class FusionStage(Stage):
         return self._cached(batch, compute, low, self._vq, self._vq_low)
 
     @torch.no_grad()
-    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> dict[str, Any]:
-        """With ``fusion.trust_floor_margin``: the trust floor from the training windows'
-        reconstruction (their trust maps, cached for training), set on the fusion and returned
-        as ``{"fusion.trust_floor": ...}`` for the checkpoints' config."""
+    def prepare(self, windows: Dataset[dict[str, Any]]) -> dict[str, Any]:
+        """With ``fusion.trust_floor_margin``: the trust floor from the reconstruction of
+        every training window (its trust maps, cached for training; each process of a
+        distributed run reads its share), set on the fusion and returned as
+        ``{"fusion.trust_floor": ...}`` for the checkpoints' config."""
         cfg = self.fusion.cfg
         if cfg.trust_floor_margin is None:
             return {}
+        distributed = dist.is_available() and dist.is_initialized()
+        rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
+        mine = list(range(rank, len(windows), world))  # type: ignore[arg-type]
+        size = self.model.cfg.train.batch_size
         lowest = torch.tensor(float("inf"))
-        for batch in tqdm(train_loader, desc="trust floor", unit="batch", disable=None):
+        for start in tqdm(range(0, len(mine), size), desc="trust floor", disable=rank != 0):
+            batch = collate([windows[i] for i in mine[start : start + size]])
             entries = self._vq_entries(batch, _labels(batch, "history", self.device), [])
-            quality = torch.stack([e[1] for e in entries if e[1] is not None]).float()
-            recon, seen = window_reconstruction(quality)
+            maps = [quality for _, quality in entries if quality is not None]
+            if not maps:
+                continue
+            recon, seen = window_reconstruction(torch.stack(maps).float())
             if bool(seen.any()):
                 lowest = torch.minimum(lowest, recon[seen].min())
-        if dist.is_available() and dist.is_initialized():  # every rank saw a share
+        if distributed:
             lowest = lowest.to(self.device)
             dist.all_reduce(lowest, op=dist.ReduceOp.MIN)
         if not bool(torch.isfinite(lowest)):

@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from fsfnet.config import StageSchedule, TrainConfig
@@ -59,9 +60,10 @@ class Stage:
     def begin(self) -> None:
         """Called once when a run of the stage starts afresh (not when it resumes)."""
 
-    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> dict[str, Any]:
-        """Called before the stage's first step of every run, fresh or resumed: settings it
-        derives from the training data, as dotted config keys and values (none by default)."""
+    def prepare(self, windows: Dataset[dict[str, Any]]) -> dict[str, Any]:
+        """Called before the stage's first step of every run, fresh or resumed, with the
+        training windows: settings it derives from them, as dotted config keys and values
+        (none by default)."""
         return {}
 
     score_name = "miou"  # names the rule of :meth:`score` in checkpoints
@@ -207,10 +209,10 @@ class Trainer:
 
     # -- public ---------------------------------------------------------------------------
 
-    def prepare(self, train_loader: Iterable[dict[str, Any]]) -> None:
-        """The stage's look at the training data (:meth:`Stage.prepare`): what it derives is
-        logged and written into the config its checkpoints carry."""
-        derived = self.stage.prepare(train_loader)
+    def prepare(self, windows: Dataset[dict[str, Any]]) -> None:
+        """The stage's look at the training windows (:meth:`Stage.prepare`): what it derives
+        is logged and written into the config its checkpoints carry."""
+        derived = self.stage.prepare(windows)
         for key, value in derived.items():
             *parents, leaf = key.split(".")
             section = self.config
