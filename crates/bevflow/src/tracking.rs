@@ -183,8 +183,15 @@ pub(crate) fn overlap_step(
     ) else {
         return guess;
     };
-    let (u_lo, u_hi) = ((au0 + su0).min(bu0 - su1), (au1 + su1).max(bu1 - su0));
-    let (v_lo, v_hi) = ((av0 + sv0).min(bv0 - sv1), (av1 + sv1).max(bv1 - sv0));
+    // the cells themselves, and where every searched step carries them
+    let (u_lo, u_hi) = (
+        au0.min(bu0).min(au0 + su0).min(bu0 - su1),
+        au1.max(bu1).max(au1 + su1).max(bu1 - su0),
+    );
+    let (v_lo, v_hi) = (
+        av0.min(bv0).min(av0 + sv0).min(bv0 - sv1),
+        av1.max(bv1).max(av1 + sv1).max(bv1 - sv0),
+    );
     let (width, height) = (u_hi - u_lo + 1, v_hi - v_lo + 1);
     // per cell, the vote of a cell carried onto it: +1 on the other object, -1 elsewhere in
     // the other frame's view, 0 outside it
@@ -320,6 +327,44 @@ mod tests {
             (3.0, 0.0),
         );
         assert_eq!(step, (3.0, 0.0));
+    }
+
+    #[test]
+    fn the_search_reads_inside_its_raster_for_any_objects_guess_and_ego_motion() {
+        // the raster must hold both outlines and every searched step of them, whatever the
+        // guess (a step of the engine once read outside it: a panic in the forecast)
+        let grid = Grid::new("map", 20, 30, 4).unwrap();
+        let mut seed = 7u64;
+        let mut next = |n: u64| {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            ((seed >> 33) % n) as usize
+        };
+        for _ in 0..2000 {
+            let (u0, v0) = (next(30), next(20));
+            let (u1, v1) = ((u0 + next(12)).min(29), (v0 + next(6)).min(19));
+            let mut map = vec![NONE; 20 * 30];
+            for v in v0..=v1 {
+                for u in u0..=u1 {
+                    map[v * 30 + u] = 4;
+                }
+            }
+            let (ids_a, a) = components(&map, 20, 30);
+            let (w0, x0) = (next(30), next(20));
+            let mut map = vec![NONE; 20 * 30];
+            for v in x0..=(x0 + next(6)).min(19) {
+                for u in w0..=(w0 + next(12)).min(29) {
+                    map[v * 30 + u] = 4;
+                }
+            }
+            let (ids_b, b) = components(&map, 20, 30);
+            let angle = (next(200) as f64 - 100.0) / 500.0;
+            let (s, c) = angle.sin_cos();
+            let shift = (next(40) as f64 - 20.0, next(40) as f64 - 20.0);
+            let ego = Homography::new(c, -s, shift.0, s, c, shift.1, 0.0, 0.0, 1.0);
+            let guess = (next(60) as f64 / 2.0 - 15.0, next(60) as f64 / 2.0 - 15.0);
+            let step = overlap_step((&ids_a, 0, &a[0]), (&ids_b, 0, &b[0]), &ego, grid, guess);
+            assert!(step.0.is_finite() && step.1.is_finite());
+        }
     }
 
     #[test]

@@ -437,7 +437,10 @@ class FusionStage(Stage):
         mine = list(range(rank, len(windows), world))  # type: ignore[arg-type]
         size = self.model.cfg.train.batch_size
         lowest = torch.tensor(float("inf"))
-        for start in tqdm(range(0, len(mine), size), desc="trust floor", disable=rank != 0):
+        bar = tqdm(
+            range(0, len(mine), size), desc="trust floor", disable=None if rank == 0 else True
+        )
+        for start in bar:
             batch = collate([windows[i] for i in mine[start : start + size]])
             entries = self._vq_entries(batch, _labels(batch, "history", self.device), [])
             maps = [quality for _, quality in entries if quality is not None]
