@@ -136,12 +136,12 @@ pub fn movers(
         }
         let shift = least_squares_step(&steps);
         let speed = shift.0.hypot(shift.1);
-        if speed < params.min_speed {
-            continue; // parked: the ego warp carries it
+        if speed.is_nan() || speed < params.min_speed {
+            continue; // parked (or no motion at all): the ego warp carries it
         }
         let turn = turns.iter().sum::<f64>() / turns.len().max(1) as f64;
         let most = speed / params.min_turn_radius.max(f64::MIN_POSITIVE);
-        let turn = turn.clamp(-most, most);
+        let turn = turn.max(-most).min(most); // no panic for odd parameters, unlike clamp
         out.push(Mover {
             id: j as u32,
             component: component.clone(),

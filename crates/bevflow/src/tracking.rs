@@ -88,7 +88,7 @@ pub(crate) fn turn_between(a: &Component, b: &Component, ego_turn: f64, max_turn
     let pi = std::f64::consts::PI;
     let mut turn = angle_b - angle_a - ego_turn;
     turn -= pi * (turn / pi).round(); // an axis has no head: angles are equal modulo pi
-    turn.clamp(-max_turn, max_turn)
+    turn.max(-max_turn).min(max_turn) // no panic for a bad bound, unlike clamp
 }
 
 /// Whether the component touches the border of the grid: part of the object may lie outside,
@@ -126,8 +126,9 @@ pub(crate) fn overlap_step(
     let Some(back) = ego.try_inverse() else {
         return guess;
     };
-    if !(guess.0.is_finite() && guess.1.is_finite()) {
-        return guess;
+    let across = (grid.x + grid.y) as f64; // a step farther than this overlaps nothing
+    if !(guess.0.abs() <= across && guess.1.abs() <= across) {
+        return guess; // (NaN too)
     }
     let cells_of = |(ids, id, c): Side| -> Vec<(f64, f64)> {
         let (u0, u1, v0, v1) = c.bounds;
@@ -137,7 +138,7 @@ pub(crate) fn overlap_step(
             .map(|(u, v)| (u as f64, v as f64))
             .collect()
     };
-    let limit = 4.0 * (grid.x + grid.y) as f64; // far outside the grid: no overlap there
+    let limit = 4.0 * across; // far outside the grid: no overlap there
     let carried: Vec<(isize, isize)> = cells_of(a)
         .into_iter()
         .filter_map(|(u, v)| apply(ego, u, v))
@@ -170,6 +171,13 @@ pub(crate) fn overlap_step(
         };
         (pu - t * su).hypot(pv - t * sv)
     };
+    // a carried cell that no searched step brings into the grid votes nothing forward, and
+    // backward only cells of the grid less a step are read: such a cell never counts
+    let (y, x) = (grid.y as isize, grid.x as isize);
+    let carried: Vec<(isize, isize)> = carried
+        .into_iter()
+        .filter(|&(u, v)| (-su1..y - su0).contains(&u) && (-sv1..x - sv0).contains(&v))
+        .collect();
     // the raster: every cell that a searched step can carry either set to
     let range = |cells: &[(isize, isize)], pick: fn(&(isize, isize)) -> isize| {
         let lo = cells.iter().map(pick).min();
