@@ -298,43 +298,26 @@ mod tests {
         components(&map, 20, 30)
     }
 
+    /// The [`overlap_step`] of the car over the columns `before` to the car over `now`, on
+    /// a 20 x 30 grid with no ego motion.
+    fn step_of(before: (usize, usize), now: (usize, usize), guess: (f64, f64)) -> (f64, f64) {
+        let grid = Grid::new("map", 20, 30, 4).unwrap();
+        let ((ids_a, a), (ids_b, b)) = (car(before.0, before.1), car(now.0, now.1));
+        let (a, b) = ((ids_a.as_slice(), 0, &a[0]), (ids_b.as_slice(), 0, &b[0]));
+        overlap_step(a, b, &Homography::identity(), grid, guess)
+    }
+
     #[test]
     fn an_object_entering_the_grid_steps_by_what_is_in_view_not_its_centroid() {
-        let grid = Grid::new("map", 20, 30, 4).unwrap();
         // a car 12 cells long, 3 cells a frame into view over the left border: 5 then 8 of
         // its columns in view; their centroid moves 1.5 cells
-        let ((ids_a, a), (ids_b, b)) = (car(0, 4), car(0, 7));
-        let guess = (b[0].centroid.0 - a[0].centroid.0, 0.0);
-        assert!((guess.0 - 1.5).abs() < 1e-9);
-        let id = Homography::identity();
-        let step = overlap_step((&ids_a, 0, &a[0]), (&ids_b, 0, &b[0]), &id, grid, guess);
-        assert!(
-            (step.0 - 3.0).abs() < 0.3 && step.1.abs() < 1e-9,
-            "{step:?}"
-        );
+        let step = step_of((0, 4), (0, 7), (1.5, 0.0));
+        assert!((step.0 - 3.0).abs() < 0.3 && step.1 == 0.0, "{step:?}");
         // a bus at 14 cells a frame: 7 then 21 columns in view, the centroid 7 cells on
-        let ((ids_a, a), (ids_b, b)) = (car(0, 6), car(0, 20));
-        let step = overlap_step(
-            (&ids_a, 0, &a[0]),
-            (&ids_b, 0, &b[0]),
-            &id,
-            grid,
-            (7.0, 0.0),
-        );
-        assert!(
-            (step.0 - 14.0).abs() < 0.3 && step.1.abs() < 1e-9,
-            "{step:?}"
-        );
+        let step = step_of((0, 6), (0, 20), (7.0, 0.0));
+        assert!((step.0 - 14.0).abs() < 0.3 && step.1 == 0.0, "{step:?}");
         // a step the object's cells agree with everywhere in view stays (a car in the middle)
-        let ((ids_a, a), (ids_b, b)) = (car(10, 15), car(13, 18));
-        let step = overlap_step(
-            (&ids_a, 0, &a[0]),
-            (&ids_b, 0, &b[0]),
-            &id,
-            grid,
-            (3.0, 0.0),
-        );
-        assert_eq!(step, (3.0, 0.0));
+        assert_eq!(step_of((10, 15), (13, 18), (3.0, 0.0)), (3.0, 0.0));
     }
 
     #[test]
