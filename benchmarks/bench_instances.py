@@ -29,6 +29,7 @@ import numpy as np
 
 from fsfnet import bevflow
 from fsfnet.data.synth import SceneData, SynthConfig, make_scene
+from fsfnet.geometry import pixel_to_metric
 from fsfnet.labels import FREE, MOVABLE_CLASSES, VOXEL_SIZE
 from fsfnet.testing import street_sequences
 
@@ -76,8 +77,8 @@ def planar(x: float, y: float, yaw: float) -> np.ndarray:
     return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
 
 
-def bound(scene: SceneData, last: int, future: bool) -> np.ndarray:
-    """The ``bound-future`` (else ``bound-cv``) forecast of the history ending at frame
+def bounds(scene: SceneData, last: int) -> dict[str, np.ndarray]:
+    """The ``bound-cv`` and ``bound-future`` forecasts of the history ending at frame
     ``last`` (module docstring)."""
     history = scene.semantics[last - 3 : last + 1].copy()
     grid = history.shape[1:]
@@ -103,23 +104,22 @@ def bound(scene: SceneData, last: int, future: bool) -> np.ndarray:
         if voxels.any():
             movers.append((agent, voxels))
             history[-1][voxels] = FREE
-    out = bevflow.forecast(history, STEPS, ego_motion=np.repeat(pair[None], STEPS, 0))
-    to_metric = np.array(
-        [[0.0, VOXEL_SIZE, centres[0][0]], [VOXEL_SIZE, 0.0, centres[1][0]], [0, 0, 1]]
-    )
+    rest = bevflow.forecast(history, STEPS, ego_motion=np.repeat(pair[None], STEPS, 0))
+    out = {"bound-cv": rest, "bound-future": rest.copy()}
+    to_metric = pixel_to_metric(grid)
     for agent, voxels in movers:
         i, j, z = np.nonzero(voxels)
         pixels = np.stack([j, i, np.ones_like(i)]).astype(float)  # (u, v, 1)
         track = agent.track
         for k in range(1, STEPS + 1):
             constant = track[last] + k * (track[last] - track[last - 1])
-            moved = planar(*(track[last + k] if future else constant))
-            motion = np.linalg.inv(ego) @ moved @ np.linalg.inv(planar(*track[last])) @ ego
-            h = np.linalg.matrix_power(pair, k) @ np.linalg.inv(to_metric) @ motion @ to_metric
-            p = h @ pixels
-            u, v = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
-            ok = (v >= 0) & (v < grid[0]) & (u >= 0) & (u < grid[1])
-            out[k - 1, v[ok], u[ok], z[ok]] = agent.label
+            for name, pose in (("bound-cv", constant), ("bound-future", track[last + k])):
+                motion = np.linalg.inv(ego) @ planar(*pose) @ np.linalg.inv(planar(*track[last]))
+                h = np.linalg.inv(to_metric) @ (motion @ ego) @ to_metric
+                p = np.linalg.matrix_power(pair, k) @ h @ pixels
+                u, v = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
+                ok = (v >= 0) & (v < grid[0]) & (u >= 0) & (u < grid[1])
+                out[name][k - 1, v[ok], u[ok], z[ok]] = agent.label
     return out
 
 
@@ -175,11 +175,8 @@ def main() -> None:
         windows = [
             (s.semantics[t - 3 : t + 1], s.semantics[t + 1 : t + 1 + STEPS]) for s, t in lasts
         ]
-        bounds = {
-            f"bound-{kind}": [bound(s, t, kind == "future") for s, t in lasts]
-            for kind in ("cv", "future")
-        }
-        report(name, windows, bounds)
+        per_window = [bounds(s, t) for s, t in lasts]
+        report(name, windows, {key: [b[key] for b in per_window] for key in per_window[0]})
     sequences = [s for seed in range(args.scenes) for s in street_sequences(grid, 16, seed)]
     report("street world built here", sequences)
 

@@ -10,7 +10,7 @@ use crate::forecast::rigid_parameters;
 use crate::grid::Grid;
 use crate::homography::{apply, Homography};
 use crate::tracking::{cut_by_edge, least_squares_step, matches, overlap_step, turn_between, Back};
-use crate::warp::rounded_index;
+use crate::warp::{cell_of, source_cell};
 use crate::FREE;
 
 /// Limits of the per-object motion, in grid cells and radians per frame.
@@ -280,26 +280,6 @@ fn target_box(
         return None;
     }
     Some((u_lo as usize, u_hi as usize, v_lo as usize, v_hi as usize))
-}
-
-/// The cell of the homogeneous point `p` (nearest, ties to even), or `None` outside the grid
-/// or at infinity.
-#[inline]
-fn source_cell(p: [f64; 3], grid: Grid) -> Option<usize> {
-    if p[2].abs() < f64::EPSILON {
-        return None;
-    }
-    let w = 1.0 / p[2];
-    Some(rounded_index(p[1] * w, grid.x)? * grid.y + rounded_index(p[0] * w, grid.y)?)
-}
-
-/// The cell `H (u, v)` falls in (nearest, ties to even), or `None` outside the grid.
-#[inline]
-pub(crate) fn cell_of(h: &Homography, u: f64, v: f64, grid: Grid) -> Option<usize> {
-    source_cell(
-        [0, 1, 2].map(|r| h[(r, 0)] * u + h[(r, 1)] * v + h[(r, 2)]),
-        grid,
-    )
 }
 
 #[cfg(test)]

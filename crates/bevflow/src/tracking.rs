@@ -6,7 +6,7 @@
 use crate::components::Component;
 use crate::grid::Grid;
 use crate::homography::{apply, Homography};
-use crate::instances::cell_of;
+use crate::warp::cell_of;
 
 /// A match back in time: the index of the component in the frame before, and the step.
 pub(crate) type Back = (usize, (f64, f64));

@@ -24,6 +24,26 @@ pub fn warp_frame(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
 /// rounding mode (ties to even), without a libm call on baseline x86-64.
 const MAGIC: f64 = 6_755_399_441_055_744.0;
 
+/// The cell of the homogeneous point `p` (nearest, ties to even), or `None` outside the grid
+/// or at infinity.
+#[inline]
+pub(crate) fn source_cell(p: [f64; 3], grid: Grid) -> Option<usize> {
+    if p[2].abs() < f64::EPSILON {
+        return None;
+    }
+    let w = 1.0 / p[2];
+    Some(rounded_index(p[1] * w, grid.x)? * grid.y + rounded_index(p[0] * w, grid.y)?)
+}
+
+/// The cell `H (u, v)` falls in (nearest, ties to even), or `None` outside the grid.
+#[inline]
+pub(crate) fn cell_of(h: &Homography, u: f64, v: f64, grid: Grid) -> Option<usize> {
+    source_cell(
+        [0, 1, 2].map(|r| h[(r, 0)] * u + h[(r, 1)] * v + h[(r, 2)]),
+        grid,
+    )
+}
+
 /// `x` rounded to the nearest integer (ties to even) when that lies in `0..n`.
 #[inline(always)]
 pub(crate) fn rounded_index(x: f64, n: usize) -> Option<usize> {

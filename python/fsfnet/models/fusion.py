@@ -396,8 +396,7 @@ class QualityFusion(nn.Module):
         logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
         logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
         if trust is not None and self.cfg.trust_floor > 0 and not self.training:
-            fill = None if band_fill is None else band_fill.reshape(n, x, y, z).long()
-            logits = self._keep_bev_where_untrusted(logits, bev, trust, fill, f)
+            logits = self._keep_bev_where_untrusted(logits, bev, trust, band_fill, f)
 
         output = FusionOutput(
             logits=logits.reshape(b, f, x, y, z, c).permute(0, 1, 5, 2, 3, 4),  # a view
@@ -415,7 +414,7 @@ class QualityFusion(nn.Module):
         """``logits (N, X, Y, Z, C)``, N = windows x ``frames``, with BEV flow's label forced
         in the covered columns of every frame of a window whose mean reconstruction over the
         covered columns of all its frames is below ``cfg.trust_floor``, and ``band_fill``'s
-        (N, X, Y, Z), when given, in the rest of such a window's frames. (One world, one
+        (B, F, X, Y, Z), when given, in the rest of such a window's frames. (One world, one
         verdict: a late frame of a fast window covers a sliver at the grid's edge, or
         nothing, and would be judged on that alone.)"""
         covered = trust[:, 0] > 0.5  # (N, X, Y), N = windows x frames
@@ -425,11 +424,9 @@ class QualityFusion(nn.Module):
             return logits
         if band_fill is None:
             labels, keep = bev, untrusted & covered
-        else:
-            labels, keep = (
-                torch.where(covered[..., None], bev, band_fill),
-                untrusted.expand_as(covered),
-            )
+        else:  # (B, F, X, Y, Z) as given: reshaped (a copy of an expanded view) only here
+            fill = band_fill.reshape(bev.shape).long()
+            labels, keep = torch.where(covered[..., None], bev, fill), untrusted.expand_as(covered)
         forced = torch.zeros_like(logits).scatter_(-1, labels[..., None], UNTRUSTED_LOGIT)
         return torch.where(keep[..., None, None], forced, logits)
 
