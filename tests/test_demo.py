@@ -13,7 +13,7 @@ from fsfnet.demo import _ensure_data
 
 GRID = (32, 32, 16)
 
-METHODS = ("copy", "bevflow", "bevflow-instances", "vq-mamba", "fsfnet")
+METHODS = ("copy", "bevflow", "bevflow-poses", "bevflow-instances", "vq-mamba", "fsfnet")
 
 
 def test_demo_writes_table_results_and_pictures(

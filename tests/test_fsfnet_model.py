@@ -50,7 +50,10 @@ def _stand_ins(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
 
 def _config() -> FSFNetConfig:
-    return FSFNetConfig.preset("tiny").override([f"data.grid={list(GRID)}"])
+    # the past-pose ego motion has tests of its own (test_ego_motion.py)
+    return FSFNetConfig.preset("tiny").override(
+        [f"data.grid={list(GRID)}", "data.past_poses=false"]
+    )
 
 
 def _model(seed: int = 0) -> FSFNet:

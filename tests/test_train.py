@@ -31,6 +31,8 @@ SMALL = [
     "train.val_batches=1",
     "--set",
     "train.log_every=1",
+    "--set",
+    "data.past_poses=false",
     "--device",
     "cpu",
 ]
@@ -55,7 +57,10 @@ def trained(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _config() -> FSFNetConfig:
-    return FSFNetConfig.preset("tiny").override([f"data.grid={list(GRID)}"])
+    # the past-pose ego motion has tests of its own (test_ego_motion.py)
+    return FSFNetConfig.preset("tiny").override(
+        [f"data.grid={list(GRID)}", "data.past_poses=false"]
+    )
 
 
 def _log(out: Path) -> list[dict]:

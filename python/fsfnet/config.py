@@ -36,6 +36,11 @@ class DataConfig:
     history: int = 4  # input frames (paper: 4; OccWorld protocol: 5)
     future: int = 4  # forecast frames (paper: 4; OccWorld protocol: 6)
     grid: tuple[int, int, int] = (200, 200, 16)
+    # Beyond the paper: the model reads the window's past ego poses (``rel_motion`` of the
+    # history, which a vehicle always knows) and extrapolates them at constant acceleration
+    # (fsfnet.ego_motion) as the ego motion of its BEV-flow input and of the predictor's
+    # ego alignment. False: the paper's estimate from the frames, repeated.
+    past_poses: bool = False
 
     def __post_init__(self) -> None:
         grid = self.grid
@@ -56,7 +61,7 @@ class DataConfig:
 
     @classmethod
     def tiny(cls) -> DataConfig:
-        return cls()
+        return cls(past_poses=True)
 
 
 @dataclass

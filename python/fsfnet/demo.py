@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from fsfnet.evaluate.runner import Results
     from fsfnet.train.trainer import FitResult
 
-METHODS = ("copy", "bevflow", "bevflow-instances", "vq-mamba", "fsfnet")
+METHODS = ("copy", "bevflow", "bevflow-poses", "bevflow-instances", "vq-mamba", "fsfnet")
 # The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no-vq": {"vq_input": False},  # the U-Net on BEV flow alone

@@ -24,8 +24,9 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--method",
         default="copy,bevflow",
-        help="comma-separated methods: copy, bevflow, bevflow-cv, bevflow-instances, or learned "
-        "ones (fsfnet, vq-mamba, ...) with --checkpoint (default: copy,bevflow)",
+        help="comma-separated methods: copy, bevflow, bevflow-cv, bevflow-instances, "
+        "bevflow-poses, or learned ones (fsfnet, vq-mamba, ...) with --checkpoint "
+        "(default: copy,bevflow)",
     )
     parser.add_argument("--checkpoint", default=None, help="FSF-Net checkpoint for learned methods")
     parser.add_argument("--device", default=None, help="torch device for learned methods")

@@ -2,8 +2,8 @@
 
 A method takes a batch (the sample dict of docs/contracts.md, stacked along a batch axis,
 as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by name:
-``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances`` and the learned ones from a
-checkpoint (:class:`ModelMethod`, over ``FSFNet.forecast``).
+``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances``, ``bevflow-poses`` and the
+learned ones from a checkpoint (:class:`ModelMethod`, over ``FSFNet.forecast``).
 """
 
 from __future__ import annotations
@@ -14,17 +14,25 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from fsfnet.arrays import host
+from fsfnet.ego_motion import future_motion
 from fsfnet.errors import InputError
 
 if TYPE_CHECKING:
     from fsfnet.models.fsfnet import FSFNet
 
-BASELINES: tuple[str, ...] = ("copy", "bevflow", "bevflow-cv", "bevflow-instances")
+BASELINES: tuple[str, ...] = (
+    "copy",
+    "bevflow",
+    "bevflow-cv",
+    "bevflow-instances",
+    "bevflow-poses",
+)
 DISPLAY_NAMES: dict[str, str] = {
     "copy": "Copy-Paste",
     "bevflow": "BEV-Flow",
     "bevflow-cv": "BEV-Flow (const. vel.)",
     "bevflow-instances": "BEV-Flow (per object)",
+    "bevflow-poses": "BEV-Flow (past poses)",
     "vq-mamba": "VQ-Mamba",
     "fsfnet": "FSF-Net",
     "no-fusion": "w/o Quality-Fusion",
@@ -68,6 +76,13 @@ def history_of(batch: dict[str, Any]) -> np.ndarray:
     return history
 
 
+def past_ego_motion(batch: dict[str, Any], history: int) -> np.ndarray:
+    """The batch's past ego motion ``rel_motion[:, :H-1]``, float64 (B, H - 1, 4, 4)."""
+    if "rel_motion" not in batch:
+        raise InputError("past ego poses need batch['rel_motion'] (B, H + F - 1, 4, 4)")
+    return np.asarray(batch["rel_motion"], dtype=np.float64)[:, : history - 1]
+
+
 def future_ego_motion(batch: dict[str, Any], history: int) -> np.ndarray:
     """The batch's known future ego motion ``rel_motion[:, H-1:]``, float64 (B, F, 4, 4)."""
     if "rel_motion" not in batch:
@@ -90,13 +105,22 @@ class BEVFlow:
     """The coarse BEV-flow forecast of :func:`fsfnet.bevflow.forecast` (no learning).
 
     ``ego_motion=True`` hands the batch's known future ego motion
-    (``rel_motion[:, H-1:]``) to the engine, as the peers that use future poses do.
+    (``rel_motion[:, H-1:]``) to the engine, as the peers that use future poses do;
+    ``past_poses=True`` the future motion :func:`fsfnet.ego_motion.future_motion`
+    extrapolates from the past ego poses (``rel_motion[:, :H-1]``), which a vehicle knows.
     """
 
-    def __init__(self, name: str, motion: str | None = None, ego_motion: bool = False) -> None:
+    def __init__(
+        self,
+        name: str,
+        motion: str | None = None,
+        ego_motion: bool = False,
+        past_poses: bool = False,
+    ) -> None:
         self.name = name
         self.motion = motion
         self.ego_motion = ego_motion
+        self.past_poses = past_poses
 
     def predict(self, batch: dict[str, Any]) -> Prediction:
         from fsfnet import bevflow
@@ -108,6 +132,9 @@ class BEVFlow:
             kwargs["motion"] = self.motion
         if self.ego_motion:
             kwargs["ego_motion"] = future_ego_motion(batch, history.shape[1])
+        elif self.past_poses:
+            past = past_ego_motion(batch, history.shape[1])
+            kwargs["ego_motion"] = future_motion(past, steps)
         labels = bevflow.forecast(history, steps=steps, **kwargs)
         return Prediction(labels=np.asarray(labels, dtype=np.uint8))
 
@@ -116,7 +143,8 @@ class ModelMethod:
     """Variant ``name`` of an FSF-Net model (``FSFNet.forecast``'s ``variant``).
 
     ``ego_motion=True`` hands the batch's known future ego motion to the BEV flow; ``fsfnet``
-    also plans, from the batch's ``history_traj`` when it has one.
+    also plans, from the batch's ``history_traj`` when it has one. A model with
+    ``data.past_poses`` reads the batch's past ego motion.
     """
 
     def __init__(self, model: FSFNet, name: str, ego_motion: bool = False) -> None:
@@ -129,11 +157,19 @@ class ModelMethod:
         history = np.asarray(host(batch["history"]))  # any integer labels; forecast checks
         history_len = self.model.cfg.data.history
         motion = future_ego_motion(batch, history_len) if self.ego_motion else None
+        past_motion = None
+        if self.model.cfg.data.past_poses:
+            past_motion = past_ego_motion(batch, history_len)
         past = None
         if self.name == "fsfnet" and "history_traj" in batch:
             past = np.asarray(batch["history_traj"], dtype=np.float32)
         forecast = self.model.forecast(
-            history, motion, return_traj=past is not None, history_traj=past, variant=self.name
+            history,
+            motion,
+            return_traj=past is not None,
+            history_traj=past,
+            variant=self.name,
+            past_motion=past_motion,
         )
         if past is None:
             return Prediction(labels=forecast)
@@ -160,9 +196,10 @@ def build_method(
 ) -> Method:
     """A forecasting method by name.
 
-    ``copy``, ``bevflow``, ``bevflow-cv`` and ``bevflow-instances`` (movers carried by their
-    own motion) need nothing; any other name (``fsfnet``,
-    ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net ``checkpoint``.
+    ``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances`` (movers carried by their
+    own motion) and ``bevflow-poses`` (the ego motion from the past poses) need nothing; any
+    other name (``fsfnet``, ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net
+    ``checkpoint``.
     """
     if name == "copy":
         return CopyLast()
@@ -172,6 +209,8 @@ def build_method(
         return BEVFlow("bevflow-cv", motion="constant-velocity", ego_motion=ego_motion)
     if name == "bevflow-instances":
         return BEVFlow("bevflow-instances", motion="instances", ego_motion=ego_motion)
+    if name == "bevflow-poses":
+        return BEVFlow("bevflow-poses", ego_motion=ego_motion, past_poses=True)
     from fsfnet.models.fsfnet import VARIANTS, FSFNet  # lazily: imports torch
 
     learned = tuple(v for v in VARIANTS if v not in BASELINES)

@@ -19,6 +19,10 @@ BEV-flow forecast of step ``k`` wherever that forecast knows something, and Copy
 elsewhere; what is left for the predictor to learn is what that gets wrong: the cells that
 enter the grid, objects that move on their own, and the drift of an extrapolated turn.
 
+Where the window's past ego poses are known (the model's ``data.past_poses``), the chain is
+built from them instead and the future steps extrapolate them at constant acceleration
+(:mod:`fsfnet.ego_motion`), the ego motion the BEV-flow input then uses too.
+
 Dimension letters: ``b`` batch, ``f`` future frames, ``t`` history frames, ``x y z`` grid.
 """
 
@@ -41,26 +45,43 @@ def history_homographies(history: np.ndarray) -> np.ndarray:
     return np.stack(pairs)
 
 
-def alignment_homographies(history: np.ndarray, steps: int) -> np.ndarray:
+def alignment_homographies(
+    history: np.ndarray, steps: int, motion: np.ndarray | None = None
+) -> np.ndarray:
     """``(steps, t, 3, 3)``: entry ``[k - 1, j]`` maps history frame ``j`` of one history
-    ``(t, x, y, z)`` into future frame ``t - 1 + k`` (pixels, the engine's convention)."""
-    pairs = history_homographies(history)
+    ``(t, x, y, z)`` into future frame ``t - 1 + k`` (pixels, the engine's convention).
+
+    ``motion`` ``(t - 1 + steps, 3, 3)``, entry i mapping frame i to frame i + 1, is the
+    window's ego motion when it is known (:func:`fsfnet.ego_motion.window_homographies`);
+    None estimates it from the frames and repeats the last pair's."""
     frames = history.shape[0]
+    if motion is None:
+        pairs = history_homographies(history)
+        last_pair = pairs[-1] if frames > 1 else np.eye(3)
+        coming = [last_pair] * steps
+    else:
+        if motion.shape != (frames - 1 + steps, 3, 3):
+            raise ValueError(f"motion must be ({frames - 1 + steps}, 3, 3), got {motion.shape}")
+        pairs = np.concatenate([np.eye(3)[None], motion[: frames - 1]])
+        coming = list(motion[frames - 1 :])
     to_last = [np.eye(3)] * frames  # frame j -> frame t - 1
     for j in range(frames - 2, -1, -1):
         to_last[j] = to_last[j + 1] @ pairs[j + 1]
-    last_pair = pairs[-1] if frames > 1 else np.eye(3)
     out = np.empty((steps, frames, 3, 3))
     ahead = np.eye(3)
     for k in range(steps):
-        ahead = last_pair @ ahead  # H_T^(k + 1)
+        ahead = coming[k] @ ahead  # frame t - 1 -> frame t - 1 + k + 1
         for j in range(frames):
             out[k, j] = ahead @ to_last[j]
     return out / out[..., 2:3, 2:3]
 
 
-def align_history(history: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Histories ``(b, t, x, y, z)`` uint8 seen from each future frame.
+def align_history(
+    history: np.ndarray, steps: int, motion: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Histories ``(b, t, x, y, z)`` uint8 seen from each future frame; ``motion``, the
+    windows' known ego motion ``(b, t - 1 + steps, 3, 3)`` or None, as in
+    :func:`alignment_homographies`.
 
     Returns ``(frames, covered)``: ``frames`` uint8 ``(b, steps, t, x, y, z)``, history frame
     ``j`` warped into future frame ``k``; ``covered`` bool ``(b, steps, t, x, y)``, the
@@ -72,7 +93,7 @@ def align_history(history: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarr
     covered = np.empty((b, steps, t, x, y), dtype=bool)
     inside = np.zeros((x, y, 1), dtype=np.uint8)  # any label but free
     for i in range(b):
-        maps = alignment_homographies(history[i], steps)
+        maps = alignment_homographies(history[i], steps, None if motion is None else motion[i])
         for k in range(steps):
             for j in range(t):
                 seen = bevflow.warp(inside, maps[k, j])[..., 0] != FREE

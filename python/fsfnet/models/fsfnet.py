@@ -23,6 +23,7 @@ Only ``fsfnet`` predicts a trajectory: the planning head reads the fused feature
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, cast
 
@@ -33,6 +34,7 @@ from torch import Tensor, nn
 from fsfnet import bevflow
 from fsfnet.arrays import host
 from fsfnet.config import STAGES, FSFNetConfig
+from fsfnet.ego_motion import future_motion
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.labels import FREE, NUM_LABELS
 from fsfnet.models import checkpoint as checkpoint_file
@@ -86,19 +88,27 @@ class FSFNet(nn.Module):
 
     # ------------------------------------------------------------------ parts
 
-    def vq_forecast(self, history: Tensor) -> Tensor:
-        """VQ-Mamba: history labels (B, H, X, Y, Z) -> class probabilities (B, F, 18, X, Y, Z)."""
-        return self.vq.forecast_probs(history.long())
+    def vq_forecast(self, history: Tensor, past_motion: np.ndarray | None = None) -> Tensor:
+        """VQ-Mamba: history labels (B, H, X, Y, Z) -> class probabilities (B, F, 18, X, Y, Z).
 
-    def vq_forecast_with_quality(self, history: Tensor) -> tuple[Tensor, Tensor | None]:
+        ``past_motion`` (here and below): the windows' past relative ego motions
+        (B, H - 1, 4, 4), ``rel_motion[:, :H - 1]``, the ego motion the forecast extrapolates
+        (:mod:`fsfnet.ego_motion`); None estimates it from the frames (the paper)."""
+        return self.vq.forecast_probs(history.long(), past_motion)
+
+    def vq_forecast_with_quality(
+        self, history: Tensor, past_motion: np.ndarray | None = None
+    ) -> tuple[Tensor, Tensor | None]:
         """What the fusion reads from VQ-Mamba: :meth:`fusion_latents` decoded by
         :meth:`fusion_probs`, and the trust maps."""
         history = history.long()
-        latents, quality = self.fusion_latents(history)
+        latents, quality = self.fusion_latents(history, past_motion)
         return self.fusion_probs(latents, history), quality
 
     @torch.no_grad()
-    def fusion_latents(self, history: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    def fusion_latents(
+        self, history: Tensor, past_motion: np.ndarray | None = None
+    ) -> tuple[Tensor | None, Tensor | None]:
         """The fusion's VQ-Mamba input before decoding, small enough to cache per window:
         the code vectors (B, F, h, w, c) of VQ-Mamba's forecast (None for the no-vq ablation,
         ``fusion.vq_input=False``: VQ-Mamba is not run) and, with ``fusion.quality_inputs``,
@@ -110,11 +120,11 @@ class FSFNet(nn.Module):
         if not cfg.vq_input:
             if not cfg.quality_inputs:
                 return None, None
-            covered = self.vq.coverage(history)  # (B, F, X, Y)
+            covered = self.vq.coverage(history, past_motion)  # (B, F, X, Y)
             return None, torch.stack([covered, torch.ones_like(covered)], dim=2)
         if cfg.quality_inputs:
-            return self.vq.forecast_with_quality(history)
-        return self.vq.forecast_latents(history), None
+            return self.vq.forecast_with_quality(history, past_motion)
+        return self.vq.forecast_latents(history, past_motion), None
 
     def fusion_probs(self, latents: Tensor | None, history: Tensor) -> Tensor:
         """The class probabilities (B, F, 18, X, Y, Z) of :meth:`fusion_latents`' code vectors,
@@ -130,13 +140,18 @@ class FSFNet(nn.Module):
         shape = (b, self.cfg.data.future, NUM_LABELS, x, y, z)
         return torch.full(shape, 1.0 / NUM_LABELS, device=history.device)
 
-    def bev_forecast(self, history: np.ndarray, ego_motion: Any = None) -> np.ndarray:
+    def bev_forecast(
+        self, history: np.ndarray, ego_motion: Any = None, past_motion: np.ndarray | None = None
+    ) -> np.ndarray:
         """BEV flow: uint8 (B, H, X, Y, Z) -> uint8 (B, F, X, Y, Z), F = ``cfg.data.future``,
         with the motion model ``cfg.fusion.bev_motion``.
 
         ``ego_motion`` (known future ego motion, in any form :func:`fsfnet.bevflow.forecast`
-        accepts for a batch) is handed to the engine unchanged.
+        accepts for a batch) is handed to the engine unchanged; without it, ``past_motion``
+        gives the ego motion :func:`fsfnet.ego_motion.future_motion` extrapolates.
         """
+        if ego_motion is None and past_motion is not None:
+            ego_motion = future_motion(past_motion, self.cfg.data.future)
         kwargs: dict[str, Any] = {} if ego_motion is None else {"ego_motion": ego_motion}
         motion = cast(bevflow.Motion, self.cfg.fusion.bev_motion)  # checked by FusionConfig
         labels = bevflow.forecast(history, steps=self.cfg.data.future, motion=motion, **kwargs)
@@ -152,6 +167,7 @@ class FSFNet(nn.Module):
         return_traj: bool = False,
         history_traj: np.ndarray | Tensor | None = None,
         variant: str = "fsfnet",
+        past_motion: np.ndarray | None = None,
     ) -> Any:
         """Forecast the future frames of one sequence (T, X, Y, Z) or a batch (B, T, X, Y, Z).
 
@@ -165,6 +181,11 @@ class FSFNet(nn.Module):
         or (B, H, 2), the ego's past positions in the last frame's ego frame) or, without it,
         with the past positions :func:`estimate_history_traj` finds in the frames.
         ``variant`` picks an ablation (see the module doc); only ``fsfnet`` plans.
+        ``past_motion`` ((H - 1, 4, 4) or (B, H - 1, 4, 4), ``rel_motion[:H - 1]`` of a
+        sample) is the ego motion of the history, for a model with ``data.past_poses``: the
+        forecast extrapolates it (:mod:`fsfnet.ego_motion`). Without it the ego motion is
+        estimated from the frames, as the paper does (a model trained with past poses then
+        warns: it forecasts less well so).
         """
         self.check_variant(variant)
         frames, single = self._history_batch(history)
@@ -181,7 +202,8 @@ class FSFNet(nn.Module):
         if ego_motion is not None:
             motion = _as_float64(ego_motion, "ego_motion")
             motion = motion[None] if single else motion
-        labels, traj = self._run(frames, variant, motion, traj_in)
+        past = self._past_motion(past_motion, frames.shape[0], single)
+        labels, traj = self._run(frames, variant, motion, traj_in, past)
 
         if isinstance(history, Tensor):
             labels_out: Any = torch.from_numpy(labels).to(history.device)
@@ -215,6 +237,7 @@ class FSFNet(nn.Module):
         variant: str,
         ego_motion: Any,
         history_traj: np.ndarray | None,
+        past_motion: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Labels uint8 (B, F, X, Y, Z) and, with ``history_traj``, traj float32 (B, F, 2)."""
         was_training = self.training
@@ -223,16 +246,16 @@ class FSFNet(nn.Module):
             device = self.device
             traj = None
             if variant == "bevflow":
-                return self.bev_forecast(history, ego_motion), None
+                return self.bev_forecast(history, ego_motion, past_motion), None
             frames = torch.from_numpy(history).to(device)
             quality = None
             if variant == "fsfnet":  # as the fusion was trained (the no-vq ablation reads no VQ)
-                probs, quality = self.vq_forecast_with_quality(frames)
+                probs, quality = self.vq_forecast_with_quality(frames, past_motion)
             else:
-                probs = self.vq_forecast(frames)
+                probs = self.vq_forecast(frames, past_motion)
             if variant == "vq-mamba":
                 return _to_labels(probs.argmax(dim=2)), None
-            bev = self.bev_forecast(history, ego_motion)
+            bev = self.bev_forecast(history, ego_motion, past_motion)
             bev_labels = torch.from_numpy(bev).to(device).long()
             if variant == "no-fusion":
                 vq = probs.argmax(dim=2)
@@ -249,6 +272,28 @@ class FSFNet(nn.Module):
             return _to_labels(fused.logits.argmax(dim=2)), traj
         finally:
             self.train(was_training)
+
+    def _past_motion(self, past_motion: Any, batch: int, single: bool) -> np.ndarray | None:
+        """Validate ``past_motion``; return float64 (B, H - 1, 4, 4) or None."""
+        steps = self.cfg.data.history - 1
+        if past_motion is None:
+            if self.cfg.data.past_poses:
+                warnings.warn(
+                    "this model was trained with past ego poses (data.past_poses) but "
+                    "forecast got no past_motion: the ego motion is estimated from the frames",
+                    stacklevel=3,
+                )
+            return None
+        past = _as_float64(past_motion, "past_motion")
+        past = past[None] if single else past
+        if past.shape != (batch, steps, 4, 4):
+            raise InputError(
+                f"past_motion must be ({steps}, 4, 4) per sequence (rel_motion[:H - 1]), got "
+                f"{_as_float64(past_motion, 'past_motion').shape} for {batch} sequence(s)"
+            )
+        if not np.all(np.isfinite(past)):
+            raise InputError("past_motion: expected finite values, found NaN or inf")
+        return past
 
     def _history_batch(self, history: np.ndarray | Tensor) -> tuple[np.ndarray, bool]:
         """Validate ``history``; return uint8 (B, T, X, Y, Z) and whether it was one sequence."""

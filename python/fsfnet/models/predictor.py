@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -257,23 +258,29 @@ class VQMamba(nn.Module):
         self.predictor.init_embeddings(self.tokenizer.quantizer.codebook.detach())
 
     @torch.no_grad()
-    def history_inputs(self, history: Tensor) -> dict[str, Tensor]:
+    def history_inputs(
+        self, history: Tensor, past_motion: np.ndarray | None = None
+    ) -> dict[str, Tensor]:
         """The predictor's inputs for history frames ``(b, H, x, y, z)`` int64: the history
         codes ``(b, H, h, w)``, or with ``ego_align`` the codes of the history seen from each
         future frame ``(b, F, H, h, w)`` and the share of each token the warp covered."""
         if not self.predictor.cfg.ego_align:
             return {"history_codes": self.tokenizer.encode(history)}
-        return self._aligned_inputs(history)[0]
+        return self._aligned_inputs(history, past_motion)[0]
 
-    def _aligned_inputs(self, history: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor]:
+    def _aligned_inputs(
+        self, history: Tensor, past_motion: np.ndarray | None
+    ) -> tuple[dict[str, Tensor], Tensor, Tensor]:
         """The ego-aligned predictor inputs, the aligned frames ``(b, F, H, x, y, z)`` and
         the covered columns ``(b, F, H, x, y)`` (bool) they came from."""
-        frames, covered, cells = self._aligned(history)
+        frames, covered, cells = self._aligned(history, past_motion)
         codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
         return {"history_codes": codes, "covered": covered}, frames, cells
 
     @torch.no_grad()
-    def forecast_with_quality(self, history: Tensor) -> tuple[Tensor, Tensor]:
+    def forecast_with_quality(
+        self, history: Tensor, past_motion: np.ndarray | None = None
+    ) -> tuple[Tensor, Tensor]:
         """:meth:`forecast_latents` and, per future frame, two maps ``(b, F, 2, x, y)``
         float32 in [0, 1] that say how far each coarse forecast can be trusted at a column,
         computed from the history alone:
@@ -286,11 +293,11 @@ class VQMamba(nn.Module):
            forecast either).
         """
         if self.predictor.cfg.ego_align:
-            inputs, frames, cells = self._aligned_inputs(history)
+            inputs, frames, cells = self._aligned_inputs(history, past_motion)
             codes = inputs["history_codes"]
         else:
             inputs = {"history_codes": self.tokenizer.encode(history)}
-            frames, _, cells = self._aligned(history)
+            frames, _, cells = self._aligned(history, past_motion)
             codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
         logits, _ = self.predictor(**inputs)
         last = frames[:, :, -1]  # (b, F, x, y, z)
@@ -300,8 +307,11 @@ class VQMamba(nn.Module):
         return self.latents_of(logits), quality
 
     @torch.no_grad()
-    def target_codes(self, history: Tensor, future: Tensor) -> tuple[dict[str, Tensor], Tensor]:
-        """``(predictor inputs, future_codes (b, F, h, w))`` from frames.
+    def target_codes(
+        self, history: Tensor, future: Tensor, past_motion: np.ndarray | None = None
+    ) -> tuple[dict[str, Tensor], Tensor]:
+        """``(predictor inputs, future_codes (b, F, h, w))`` from frames (``past_motion``: see
+        :meth:`aligned`).
 
         The tokenizer's temporal Mamba is causal, so encoding a history followed by a future
         frame gives the history the codes it gets alone (what the predictor sees at test
@@ -311,42 +321,53 @@ class VQMamba(nn.Module):
         if not self.predictor.cfg.ego_align:
             codes = self.tokenizer.encode(torch.cat([history, future], 1))
             return {"history_codes": codes[:, :steps]}, codes[:, steps:]
-        frames, covered = self.aligned(history)  # (b, f, t, x, y, z)
+        frames, covered = self.aligned(history, past_motion)  # (b, f, t, x, y, z)
         sequences = torch.cat([frames, future[:, :, None]], 2)  # (b, f, t + 1, x, y, z)
         codes = self.tokenizer.encode(sequences.flatten(0, 1)).unflatten(0, frames.shape[:2])
         inputs = {"history_codes": codes[:, :, :steps], "covered": covered}
         return inputs, codes[:, :, steps]
 
     @torch.no_grad()
-    def aligned(self, history: Tensor) -> tuple[Tensor, Tensor]:
+    def aligned(
+        self, history: Tensor, past_motion: np.ndarray | None = None
+    ) -> tuple[Tensor, Tensor]:
         """The history seen from each future frame (:mod:`fsfnet.models.ego_align`):
         frames int64 ``(b, F, H, x, y, z)`` and the covered share of every token, float32
-        ``(b, F, H, h, w)``, on the device of ``history``."""
-        frames, share, _ = self._aligned(history)
+        ``(b, F, H, h, w)``, on the device of ``history``. ``past_motion``, the windows'
+        past relative ego motions ``(b, H - 1, 4, 4)`` (``rel_motion[:, :H - 1]``), gives the
+        ego motion (extrapolated by :func:`fsfnet.ego_motion.future_motion`); None estimates
+        it from the frames. Every method that reads the history takes it the same way."""
+        frames, share, _ = self._aligned(history, past_motion)
         return frames, share
 
     @torch.no_grad()
-    def coverage(self, history: Tensor) -> Tensor:
+    def coverage(self, history: Tensor, past_motion: np.ndarray | None = None) -> Tensor:
         """Trust map 0 of :meth:`forecast_with_quality` alone, float32 ``(b, F, x, y)``."""
-        return self._aligned(history)[2][:, :, -1].float()
+        return self._aligned(history, past_motion)[2][:, :, -1].float()
 
-    def _aligned(self, history: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _aligned(
+        self, history: Tensor, past_motion: np.ndarray | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`aligned` plus the covered columns themselves, bool ``(b, F, H, x, y)``."""
+        from fsfnet.ego_motion import window_homographies
         from fsfnet.models.ego_align import align_history
 
         steps = self.predictor.future
         labels = history.detach().to("cpu", torch.uint8).numpy()
-        frames, covered = align_history(labels, steps)
+        motion = None
+        if past_motion is not None:
+            motion = window_homographies(past_motion, steps, labels.shape[2:4])
+        frames, covered = align_history(labels, steps, motion)
         factor = self.tokenizer.cfg.downsample
         cells = torch.from_numpy(covered).to(history.device)
         share = F.avg_pool2d(cells.float().flatten(0, 2), factor).unflatten(0, covered.shape[:3])
         return torch.from_numpy(frames).to(history.device, torch.long), share, cells
 
     @torch.no_grad()
-    def forecast_latents(self, history: Tensor) -> Tensor:
+    def forecast_latents(self, history: Tensor, past_motion: np.ndarray | None = None) -> Tensor:
         """The code vectors ``(b, F, h, w, c)`` the forecast decodes: the most likely codes'
         entries, or with ``predictor.decode="expected"`` the expected embeddings."""
-        logits, _ = self.predictor(**self.history_inputs(history))
+        logits, _ = self.predictor(**self.history_inputs(history, past_motion))
         return self.latents_of(logits)
 
     def latents_of(self, logits: Tensor) -> Tensor:
@@ -356,9 +377,9 @@ class VQMamba(nn.Module):
         return self.tokenizer.quantizer.lookup(logits.argmax(2))
 
     @torch.no_grad()
-    def forecast_probs(self, history: Tensor) -> Tensor:
+    def forecast_probs(self, history: Tensor, past_motion: np.ndarray | None = None) -> Tensor:
         """Coarse forecast ``S^_p``: class probabilities ``(b, F, 18, x, y, z)`` (float32)."""
-        return self.probs_of(self.forecast_latents(history))
+        return self.probs_of(self.forecast_latents(history, past_motion))
 
     def probs_of(self, latents: Tensor) -> Tensor:
         """Code vectors ``(b, F, h, w, c)`` -> decoded class probabilities (float32)

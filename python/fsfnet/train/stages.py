@@ -23,13 +23,16 @@ from torch import nn
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
+from fsfnet.arrays import host
 from fsfnet.data.loader import collate
+from fsfnet.errors import InputError
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.fusion import window_reconstruction
 from fsfnet.train.low_trust import WindowKey, low_trust_world
 from fsfnet.train.trainer import Stage
 
 if TYPE_CHECKING:
+    from fsfnet.config import FSFNetConfig
     from fsfnet.models.fsfnet import FSFNet
     from fsfnet.models.predictor import Predictor
     from fsfnet.models.tokenizer import Tokenizer
@@ -124,6 +127,17 @@ def _labels(batch: dict[str, Any], key: str, device: torch.device) -> torch.Tens
     return torch.as_tensor(batch[key]).to(device=device, dtype=torch.long)
 
 
+def _past_motion(batch: dict[str, Any], cfg: FSFNetConfig) -> np.ndarray | None:
+    """The batch's past relative ego motions (B, H - 1, 4, 4) for a model with
+    ``data.past_poses``, else None (the model estimates them from the frames)."""
+    if not cfg.data.past_poses:
+        return None
+    if "rel_motion" not in batch:
+        raise InputError("data.past_poses needs the samples' rel_motion (B, H + F - 1, 4, 4)")
+    history = cfg.data.history
+    return np.asarray(host(batch["rel_motion"]), dtype=np.float64)[:, : history - 1]
+
+
 def _keys(batch: dict[str, Any]) -> list[WindowKey]:
     starts = batch["start"]
     starts = starts.tolist() if isinstance(starts, torch.Tensor) else list(starts)
@@ -191,6 +205,7 @@ class TokenizerStage(Stage):
     def __init__(self, model: FSFNet, device: torch.device) -> None:
         super().__init__(model.cfg.train.tokenizer)
         self.device = device
+        self.cfg = model.cfg
         self.vq = model.vq
         self.module = TokenizerStep(model.tokenizer)
 
@@ -203,7 +218,7 @@ class TokenizerStage(Stage):
         future = _labels(batch, "future", self.device)
         if not self.vq.predictor.cfg.ego_align:
             return torch.cat([history, future], dim=1)
-        frames, _ = self.vq.aligned(history)  # (B, F, H, X, Y, Z)
+        frames, _ = self.vq.aligned(history, _past_motion(batch, self.cfg))  # (B, F, H, X, Y, Z)
         if pick is None:
             pick = torch.randint(future.shape[1], (future.shape[0],))
         rows = torch.arange(future.shape[0])
@@ -243,6 +258,7 @@ class PredictorStage(Stage):
         self.device = device
         self.tokenizer: Tokenizer = _freeze(model.tokenizer)
         self.predictor: Predictor = model.predictor
+        self.cfg = model.cfg
         self.vq = model.vq
         self.module = PredictorStep(model.predictor, self.tokenizer)
         self._codes = WindowCache()
@@ -272,7 +288,9 @@ class PredictorStage(Stage):
         def compute(rows: list[int]) -> list[tuple[dict[str, torch.Tensor], torch.Tensor]]:
             history = _labels(batch, "history", self.device)[rows]
             future = _labels(batch, "future", self.device)[rows]
-            inputs, targets = self.vq.target_codes(history, future)
+            past = _past_motion(batch, self.cfg)
+            past = None if past is None else past[rows]
+            inputs, targets = self.vq.target_codes(history, future, past)
             return [
                 (
                     {name: _compact(value[j]) for name, value in inputs.items()},
@@ -339,6 +357,7 @@ class FusionStage(Stage):
         _freeze(model.tokenizer)
         _freeze(model.predictor)
         self.model = model
+        self.cfg = model.cfg
         self.fusion = model.fusion
         train = model.cfg.train
         self.module = FusionStep(
@@ -384,7 +403,9 @@ class FusionStage(Stage):
 
         def compute(rows: list[int]) -> list[np.ndarray]:
             frames = history[rows].to("cpu", torch.uint8).numpy()
-            return list(self.model.bev_forecast(np.ascontiguousarray(frames)))
+            past = _past_motion(batch, self.cfg)
+            past = None if past is None else past[rows]
+            return list(self.model.bev_forecast(np.ascontiguousarray(frames), past_motion=past))
 
         stacked = np.stack(self._cached(batch, compute, low, self._bev, self._bev_low))
         return torch.from_numpy(stacked).to(self.device).long()
@@ -410,7 +431,10 @@ class FusionStage(Stage):
         """Every row's cached ``FSFNet.fusion_latents`` (latents, trust maps)."""
 
         def compute(rows: list[int]) -> list[VQEntry]:
-            latents, quality = self.model.fusion_latents(history[rows])
+            past = _past_motion(batch, self.cfg)
+            latents, quality = self.model.fusion_latents(
+                history[rows], None if past is None else past[rows]
+            )
             latents = None if latents is None else latents.cpu()
             quality = None if quality is None else quality.to("cpu", torch.float16)
             return [

@@ -1,0 +1,154 @@
+"""The ego motion from past poses (fsfnet.ego_motion) and where the model uses it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fsfnet import bevflow
+from fsfnet.config import FSFNetConfig
+from fsfnet.ego_motion import (
+    ego_steps,
+    future_motion,
+    motions_of_steps,
+    step_homographies,
+    window_homographies,
+)
+from fsfnet.errors import InputError
+from fsfnet.evaluate.methods import build_method
+from fsfnet.geometry import homography_from_motion, relative_motions, yaw_pose
+from fsfnet.models.ego_align import align_history, alignment_homographies, history_homographies
+from fsfnet.models.fsfnet import FSFNet
+
+GRID = (32, 32, 8)
+
+
+def _poses(xs: list[float], ys: list[float], yaws: list[float]) -> np.ndarray:
+    return np.stack([yaw_pose(x, y, a) for x, y, a in zip(xs, ys, yaws, strict=True)])
+
+
+def _accelerating(frames: int, v0: float = 4.0, accel: float = 2.0, yaw: float = 0.3):
+    """Poses of an ego on a straight line (heading ``yaw``) at constant acceleration, 0.5 s
+    apart."""
+    t = 0.5 * np.arange(frames)
+    s = v0 * t + 0.5 * accel * t**2
+    return _poses(list(s * np.cos(yaw)), list(s * np.sin(yaw)), [yaw] * frames)
+
+
+def test_ego_steps_are_the_egos_own_moves_and_invert() -> None:
+    # from (1, 2) heading 90 degrees, 3 m ahead is +y; then 0.1 rad more to the left
+    poses = _poses([1.0, 1.0], [2.0, 5.0], [np.pi / 2, np.pi / 2 + 0.1])
+    steps = ego_steps(relative_motions(poses))
+    np.testing.assert_allclose(steps, [[3.0, 0.0, 0.1]], atol=1e-12)
+    moves = np.array([[2.0, -0.5, 0.2], [0.0, 0.0, 0.0], [-1.0, 0.3, -0.05]])
+    np.testing.assert_allclose(ego_steps(motions_of_steps(moves)), moves, atol=1e-12)
+
+
+def test_constant_acceleration_is_extrapolated_exactly() -> None:
+    rel = relative_motions(_accelerating(8))  # (7, 4, 4): 3 past and 4 future steps
+    np.testing.assert_allclose(future_motion(rel[:3], 4), rel[3:], atol=1e-9)
+    # a batch gives one forecast per window
+    batch = future_motion(np.stack([rel[:3], rel[1:4]]), 3)
+    np.testing.assert_allclose(batch[1], rel[4:7], atol=1e-9)
+
+
+def test_a_steady_turn_stays_a_steady_turn_and_one_step_is_constant_velocity() -> None:
+    yaws = [0.1 * k for k in range(7)]
+    xs, ys = [0.0], [0.0]
+    for a in yaws[:-1]:  # 3 m per frame along the heading it had
+        xs.append(xs[-1] + 3 * np.cos(a))
+        ys.append(ys[-1] + 3 * np.sin(a))
+    rel = relative_motions(_poses(xs, ys, yaws))
+    np.testing.assert_allclose(future_motion(rel[:3], 3), rel[3:], atol=1e-9)
+    np.testing.assert_allclose(future_motion(rel[2:3], 2), rel[2:4], atol=1e-9)
+
+
+def test_a_braking_ego_stops_and_does_not_reverse() -> None:
+    past = motions_of_steps(np.array([[3.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
+    forward = ego_steps(future_motion(past, 4))[:, 0]
+    np.testing.assert_allclose(forward, [1.0, 0.0, 0.0, 0.0], atol=1e-12)
+    backing = motions_of_steps(np.array([[-1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]]))
+    np.testing.assert_allclose(ego_steps(future_motion(backing, 2))[:, 0], [0.0, 0.0], atol=1e-12)
+
+
+def test_bad_past_motion_is_refused() -> None:
+    with pytest.raises(InputError, match="P >= 1"):
+        future_motion(np.zeros((0, 4, 4)), 2)
+    with pytest.raises(InputError, match="finite"):
+        future_motion(np.full((2, 4, 4), np.nan), 2)
+    with pytest.raises(InputError, match="steps"):
+        future_motion(np.tile(np.eye(4), (2, 1, 1)), 0)
+
+
+def test_window_homographies_are_the_past_then_the_extrapolated_steps() -> None:
+    rel = relative_motions(_accelerating(8))
+    homs = window_homographies(rel[None, :3], 4, GRID)
+    assert homs.shape == (1, 7, 3, 3)
+    expected = [homography_from_motion(r, GRID) for r in rel]
+    np.testing.assert_allclose(homs[0], expected, atol=1e-9)
+    np.testing.assert_allclose(step_homographies(rel[:2], GRID), expected[:2], atol=1e-12)
+
+
+def test_alignment_from_a_given_motion_equals_the_estimated_alignment_it_repeats() -> None:
+    rng = np.random.default_rng(0)
+    history = rng.integers(0, 18, size=(4, *GRID), dtype=np.uint8)
+    pairs = history_homographies(history)  # (4, 3, 3), entry 0 the identity
+    motion = np.concatenate([pairs[1:], np.repeat(pairs[-1:], 3, axis=0)])  # (6, 3, 3)
+    np.testing.assert_allclose(
+        alignment_homographies(history, 3, motion), alignment_homographies(history, 3), atol=1e-9
+    )
+
+
+def _window(frames: int = 8) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    labels = rng.integers(0, 18, size=(1, 4, *GRID), dtype=np.uint8)
+    return {
+        "history": labels,
+        "future": labels,
+        "rel_motion": relative_motions(_accelerating(frames, v0=3.0, accel=1.5))[None],
+    }
+
+
+def test_the_past_pose_baseline_forecasts_what_the_true_future_motion_gives() -> None:
+    # an ego at constant acceleration: extrapolating its past is its future
+    batch = _window()
+    poses = build_method("bevflow-poses").predict(batch).labels
+    known = build_method("bevflow", ego_motion=True).predict(batch).labels
+    estimated = build_method("bevflow").predict(batch).labels
+    np.testing.assert_array_equal(poses, known)
+    assert poses.shape == (1, 4, *GRID) and not np.array_equal(poses, estimated)
+
+
+def _model() -> FSFNet:
+    torch.manual_seed(0)
+    cfg = FSFNetConfig.preset("tiny").override([f"data.grid={list(GRID)}"])
+    assert cfg.data.past_poses  # the demo's preset reads the past poses
+    return FSFNet(cfg)
+
+
+def test_the_model_extrapolates_the_past_motion_it_is_given() -> None:
+    model, batch = _model(), _window()
+    history, past = batch["history"], batch["rel_motion"][:, :3]
+    coming = future_motion(past, 4)
+    bev = model.forecast(history, variant="bevflow", past_motion=past)
+    np.testing.assert_array_equal(bev, bevflow.forecast(history, steps=4, ego_motion=coming))
+    frames, _ = model.vq.aligned(torch.from_numpy(history).long(), past)
+    expected, _ = align_history(history, 4, window_homographies(past, 4, GRID))
+    np.testing.assert_array_equal(frames.numpy(), expected)
+    assert not np.array_equal(expected, align_history(history, 4)[0])  # not the estimate
+    # one sequence takes (H - 1, 4, 4); the full forecast runs with it
+    one = model.forecast(history[0], past_motion=past[0])
+    assert one.shape == (4, *GRID) and one.dtype == np.uint8
+
+
+def test_the_model_warns_without_past_motion_and_checks_its_shape() -> None:
+    model, batch = _model(), _window()
+    with pytest.warns(UserWarning, match="past ego poses"):
+        model.forecast(batch["history"], variant="bevflow")
+    with pytest.raises(InputError, match="past_motion must be"):
+        model.forecast(batch["history"], past_motion=batch["rel_motion"])  # all 7 steps
+    bad = batch["rel_motion"][:, :3].copy()
+    bad[0, 0, 0, 0] = np.inf
+    with pytest.raises(InputError, match="finite"):
+        model.forecast(batch["history"], past_motion=bad)
