@@ -25,6 +25,7 @@ import torch
 
 from fsfnet.data.occ3d import OccWindows
 from fsfnet.data.synth import generate
+from fsfnet.ego_motion import window_homographies
 from fsfnet.evaluate.command import checkpoint_data_config
 from fsfnet.evaluate.methods import Method, Renamed, build_method, display_name
 from fsfnet.metrics import OccupancyMetrics
@@ -53,7 +54,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.demo / "train" / "fusion" / "best.pt"
-    methods: list[Method] = [build_method(n, None) for n in ("copy", "bevflow")]
+    baselines = ("copy", "bevflow", "bevflow-poses")
+    methods: list[Method] = [build_method(n, None) for n in baselines]
     methods += [build_method(n, str(checkpoint), "cpu") for n in ("vq-mamba", "fsfnet")]
     if args.ablation:
         no_vq = args.demo / "train" / "no-vq" / "fusion" / "best.pt"
@@ -85,7 +87,9 @@ def main() -> None:
     worlds["unseen: a street built by hand"] = [{"history": h, "future": f} for h, f in street]
     for title, windows in worlds.items():
         started = time.perf_counter()
-        tables = score(windows, methods)
+        # the street has no poses: its learned rows estimate the ego motion (and warn)
+        posed = "rel_motion" in windows[0]
+        tables = score(windows, [m for m in methods if posed or m.name != "bevflow-poses"])
         seconds = time.perf_counter() - started
         print(f"\n{title}: {(len(windows) + 1) // 2} windows ({seconds:.0f} s)")
         print(markdown(tables))
@@ -117,7 +121,10 @@ def score(windows: Any, methods: list[Method]) -> dict[str, dict[str, OccupancyM
     for index in range(0, len(windows), 2):  # every other window, as the demo scores them
         sample = windows[index]
         batch = {k: v[None] for k, v in sample.items() if isinstance(v, np.ndarray)}
-        covered = align_history(batch["history"], 4)[1][:, :, -1]  # (1, F, X, Y)
+        motion = None  # the band the pose-driven forecasts leave, where the window has poses
+        if "rel_motion" in batch:
+            motion = window_homographies(batch["rel_motion"][:, :3], 4, batch["history"].shape[2:4])
+        covered = align_history(batch["history"], 4, motion)[1][:, :, -1]  # (1, F, X, Y)
         band = np.broadcast_to(~covered[..., None], batch["future"].shape)
         for method in methods:
             labels = method.predict(batch).labels

@@ -50,6 +50,9 @@ def test_demo_writes_table_results_and_pictures(
     for stage in ("tokenizer", "predictor", "fusion"):
         assert (out / "train" / stage / "best.pt").is_file()
     assert (out / "train" / "metrics.jsonl").is_file()
+    # the tiny preset's config but the grid: its model reads the past ego poses
+    config = json.loads((out / "train" / "config.json").read_text())
+    assert config["data"] == {"history": 4, "future": 4, "grid": list(GRID), "past_poses": True}
 
     # a second run reuses the dataset instead of writing it again
     stamp = (out / "data" / "demo-dataset.txt").stat().st_mtime_ns

@@ -188,7 +188,7 @@ def _elapsed(started: float) -> float:
 def _config(args: argparse.Namespace) -> FSFNetConfig:
     import dataclasses
 
-    from fsfnet.config import DataConfig, FSFNetConfig
+    from fsfnet.config import FSFNetConfig
 
     tiny = FSFNetConfig.preset("tiny")
     train = tiny.train
@@ -203,7 +203,7 @@ def _config(args: argparse.Namespace) -> FSFNetConfig:
         val_batches=3,
         seed=args.seed,
     )
-    data = DataConfig(tiny.data.history, tiny.data.future, tuple(args.grid))
+    data = dataclasses.replace(tiny.data, grid=tuple(args.grid))  # the preset's other fields
     return dataclasses.replace(tiny, data=data, train=train).override(list(args.overrides))
 
 

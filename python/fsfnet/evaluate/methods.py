@@ -158,7 +158,7 @@ class ModelMethod:
         history_len = self.model.cfg.data.history
         motion = future_ego_motion(batch, history_len) if self.ego_motion else None
         past_motion = None
-        if self.model.cfg.data.past_poses:
+        if self.model.cfg.data.past_poses and "rel_motion" in batch:  # else estimated (warns)
             past_motion = past_ego_motion(batch, history_len)
         past = None
         if self.name == "fsfnet" and "history_traj" in batch:
