@@ -91,3 +91,25 @@ def test_demo_ablation_reports_the_no_vq_and_per_object_fusions_beside_fsfnet(
     # both fusions start from the same predictor
     predictor = [k for k in main_run["model"] if k.startswith("vq.predictor.")]
     assert all(torch.equal(main_run["model"][k], checkpoint["model"][k]) for k in predictor)
+
+
+def test_the_verdict_weighs_fsfnet_against_the_bev_flow_it_reads() -> None:
+    from types import SimpleNamespace
+
+    from fsfnet.demo import ordering_verdict
+
+    def rows(*mious: float) -> SimpleNamespace:
+        return SimpleNamespace(horizons=[SimpleNamespace(miou=m) for m in mious])
+
+    results = SimpleNamespace(
+        methods={
+            "fsfnet": rows(60.0, 50.0),
+            "bevflow": rows(50.0, 40.0),
+            "bevflow-poses": rows(59.0, 51.0),
+            "vq-mamba": rows(55.0, 45.0),
+        }
+    )
+    paper = ordering_verdict(results)  # type: ignore[arg-type]
+    assert "+5.00, +5.00" in paper and "above both at every horizon" in paper
+    own = ordering_verdict(results, "bevflow-poses")  # type: ignore[arg-type]
+    assert "BEV-Flow (past poses)" in own and "+1.00, -1.00" in own and "NOT above" in own

@@ -510,3 +510,29 @@ def test_validation_forecasts_an_untrusted_window_as_inference_does(
     metrics.update(torch.from_numpy(model.forecast(batch["history"].numpy())), batch["future"])
     expected = np.mean([h.miou for h in metrics.compute().horizons])
     assert scores["miou"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_the_planning_head_keeps_its_best_validated_weights(trained: Path, dataset: Path) -> None:
+    from fsfnet.data.loader import collate
+    from fsfnet.train.stages import FusionStage
+
+    model = FSFNet.load(trained / "fusion" / "best.pt", "cpu")
+    assert FSFNetConfig.preset("tiny").train.planning_keep_best
+    model.cfg.train.planning_keep_best = True
+    windows = OccWindows(dataset, "val", grid=GRID)
+    batches = [collate([windows[i] for i in range(len(windows))])]
+    stage = FusionStage(model, torch.device("cpu"))
+    with torch.no_grad():  # as the trainer validates
+        first = stage.validate(stage.module, batches)
+    assert first["planning_l2"] == first["planning_l2_trained"]
+    kept = {k: v.clone() for k, v in model.planning.state_dict().items()}
+    with torch.no_grad():  # a step that made the head worse: every weight scrambled
+        for p in model.planning.parameters():
+            p.add_(torch.randn_like(p))
+        worse = stage.validate(stage.module, batches)
+    assert worse["planning_l2_trained"] > first["planning_l2"]
+    assert worse["planning_l2"] == first["planning_l2"]  # it went back
+    for name, value in model.planning.state_dict().items():
+        assert torch.equal(value, kept[name]), name
+    # the fusion's own scores are those of the weights it was validated with, untouched
+    assert worse["miou"] == first["miou"]

@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         "absent classes count 100)"
     )
     print(compact_table(results))
-    print(ordering_verdict(results))
+    print(ordering_verdict(results, "bevflow-poses" if cfg.data.past_poses else "bevflow"))
     print(f"\ndemo finished in {time.perf_counter() - started:.0f} s; everything is in {out}/:")
     print("  results.json, results.csv, results.md   every score (per class, BEV, planning)")
     print("  pictures/                                BEV and 3D pictures of forecasts")
@@ -399,23 +399,29 @@ def predictor_summary(checkpoint: Path) -> str:
     return line
 
 
-def ordering_verdict(results: Results) -> str:
-    """One line: is FSF-Net above both coarse forecasts in mIoU at every horizon?"""
+def ordering_verdict(results: Results, bev: str = "bevflow") -> str:
+    """One line: is FSF-Net above both of its coarse forecasts in mIoU at every horizon?
+    ``bev`` names the BEV-flow row FSF-Net reads (``bevflow-poses`` for a model with
+    ``data.past_poses``: the paper's BEV flow would flatter it)."""
     methods = results.methods
-    if not {"fsfnet", "bevflow", "vq-mamba"} <= methods.keys():
+    if not {"fsfnet", bev, "vq-mamba"} <= methods.keys():
         return ""
     margins = [
         f.miou - max(b.miou, v.miou)
         for f, b, v in zip(
             methods["fsfnet"].horizons,
-            methods["bevflow"].horizons,
+            methods[bev].horizons,
             methods["vq-mamba"].horizons,
             strict=True,
         )
     ]
     met = all(m > 0 for m in margins)
     shown = ", ".join(f"{m:+.2f}" for m in margins)
+    from fsfnet.evaluate.methods import display_name
+
+    name = display_name(bev)
     return (
-        f"FSF-Net mIoU minus the better of BEV-Flow and VQ-Mamba, Next-1..{len(margins)}: "
-        f"{shown} ({'above both at every horizon' if met else 'NOT above both at every horizon'})"
+        f"FSF-Net mIoU minus the better of its inputs {name} and VQ-Mamba, "
+        f"Next-1..{len(margins)}: {shown} "
+        f"({'above both at every horizon' if met else 'NOT above both at every horizon'})"
     )

@@ -363,6 +363,7 @@ class FusionStage(Stage):
         self.module = FusionStep(
             model.fusion, model.planning, train.planning_weight, train.planning_detach
         )
+        self._best_planning: tuple[float, dict[str, torch.Tensor]] | None = None
         self._bev = WindowCache()
         self._vq = WindowCache()
         self._bev_low = WindowCache()  # the same from a relabelled history
@@ -558,13 +559,30 @@ class FusionStage(Stage):
             vq_m.update(_argmax_labels(inputs["vq_probs"].float()), future)
         if fused_m is None or bev_m is None or vq_m is None:
             return {}
+        trained_l2 = float(np.mean(l2))
+        planning_l2 = trained_l2
+        if self.cfg.train.planning_keep_best:
+            planning_l2 = self._keep_best_planning(trained_l2)
         return {
             "loss": float(np.mean(losses)),
-            "planning_l2": float(np.mean(l2)),
+            "planning_l2": planning_l2,  # of the weights the head holds from here on
+            "planning_l2_trained": trained_l2,  # of the weights it was validated with
             **_scores(fused_m),
             **_scores(bev_m, "bevflow_"),
             **_scores(vq_m, "vq_"),
         }
+
+    def _keep_best_planning(self, l2: float) -> float:
+        """``train.planning_keep_best``: remember the planning head's weights when ``l2``, its
+        validation L2, is the lowest so far, else put the remembered ones back; returns the
+        L2 of the weights the head now holds."""
+        head = self.model.planning
+        if self._best_planning is None or l2 < self._best_planning[0]:
+            state = {k: v.detach().clone() for k, v in head.state_dict().items()}
+            self._best_planning = (l2, state)
+            return l2
+        head.load_state_dict(self._best_planning[1])
+        return self._best_planning[0]
 
 
 def _stacked(entries: list[torch.Tensor | None], device: torch.device) -> torch.Tensor | None:
