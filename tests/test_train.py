@@ -33,6 +33,8 @@ SMALL = [
     "train.log_every=1",
     "--set",
     "data.past_poses=false",
+    "--set",
+    "train.planning_keep_best=false",  # so that two steps always change the head (tested apart)
     "--device",
     "cpu",
 ]
