@@ -79,11 +79,13 @@ def demo_table(args: argparse.Namespace) -> None:
         f"VQ-Mamba - Copy-Paste: mIoU {gap('vq-mamba', 'copy', 'miou')}; "
         f"IoU {gap('vq-mamba', 'copy', 'iou')}"
     )
-    best = ("bevflow", "vq-mamba")
-    print(
-        f"FSF-Net - max(BEV-Flow, VQ-Mamba): mIoU {gap('fsfnet', best, 'miou')}; "
-        f"IoU {gap('fsfnet', best, 'iou')}"
-    )
+    for bev in ("bevflow", "bevflow-poses"):  # the paper's; the one a past-pose model reads
+        if bev in methods:
+            best = (bev, "vq-mamba")
+            print(
+                f"FSF-Net - max({bev}, VQ-Mamba): mIoU {gap('fsfnet', best, 'miou')}; "
+                f"IoU {gap('fsfnet', best, 'iou')}"
+            )
     if "no-vq" in methods:
         print(
             f"FSF-Net - no-vq fusion: mIoU {gap('fsfnet', 'no-vq', 'miou')}; "
