@@ -92,8 +92,10 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
         )
     model.eval()
     history = windows[0]["history"]
-    seconds = _median_seconds(lambda: model.forecast(history), repeats)
-    gflop = _flops(lambda: model.forecast(history))
+    # the path the model runs: the window's past ego motion when it reads the poses
+    past = windows[0]["rel_motion"][: len(history) - 1] if cfg.data.past_poses else None
+    seconds = _median_seconds(lambda: model.forecast(history, past_motion=past), repeats)
+    gflop = _flops(lambda: model.forecast(history, past_motion=past))
     rows.append(_row(preset, "FSFNet.forecast (1 sequence)", seconds, gflop, peak))
     return rows
 

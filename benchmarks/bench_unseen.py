@@ -123,7 +123,8 @@ def score(windows: Any, methods: list[Method]) -> dict[str, dict[str, OccupancyM
         batch = {k: v[None] for k, v in sample.items() if isinstance(v, np.ndarray)}
         motion = None  # the band the pose-driven forecasts leave, where the window has poses
         if "rel_motion" in batch:
-            motion = window_homographies(batch["rel_motion"][:, :3], 4, batch["history"].shape[2:4])
+            past = batch["rel_motion"][:, : batch["history"].shape[1] - 1]
+            motion = window_homographies(past, 4, batch["history"].shape[2:4])
         covered = align_history(batch["history"], 4, motion)[1][:, :, -1]  # (1, F, X, Y)
         band = np.broadcast_to(~covered[..., None], batch["future"].shape)
         for method in methods:

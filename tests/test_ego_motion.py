@@ -20,6 +20,7 @@ from fsfnet.evaluate.methods import build_method
 from fsfnet.geometry import homography_from_motion, relative_motions, yaw_pose
 from fsfnet.models.ego_align import align_history, alignment_homographies, history_homographies
 from fsfnet.models.fsfnet import FSFNet
+from fsfnet.testing import drive
 
 GRID = (32, 32, 8)
 
@@ -64,10 +65,11 @@ def test_a_steady_turn_stays_a_steady_turn_and_one_step_is_constant_velocity() -
     np.testing.assert_allclose(future_motion(rel[2:3], 2), rel[2:4], atol=1e-9)
 
 
-def test_a_braking_ego_stops_and_does_not_reverse() -> None:
-    past = motions_of_steps(np.array([[3.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
-    forward = ego_steps(future_motion(past, 4))[:, 0]
-    np.testing.assert_allclose(forward, [1.0, 0.0, 0.0, 0.0], atol=1e-12)
+def test_a_braking_ego_stops_and_then_stands() -> None:
+    past = motions_of_steps(np.array([[3.0, 0.2, 0.05], [2.0, 0.3, 0.1]]))
+    coming = ego_steps(future_motion(past, 4))
+    np.testing.assert_allclose(coming[0], [1.0, 0.4, 0.15], atol=1e-12)
+    np.testing.assert_allclose(coming[1:], 0.0, atol=1e-12)  # no reversing, sliding, turning
     backing = motions_of_steps(np.array([[-1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]]))
     np.testing.assert_allclose(ego_steps(future_motion(backing, 2))[:, 0], [0.0, 0.0], atol=1e-12)
 
@@ -90,10 +92,23 @@ def test_window_homographies_are_the_past_then_the_extrapolated_steps() -> None:
     np.testing.assert_allclose(step_homographies(rel[:2], GRID), expected[:2], atol=1e-12)
 
 
+def test_alignment_chains_the_given_steps_into_every_future_frame() -> None:
+    history = np.zeros((4, *GRID), dtype=np.uint8)
+    moves = np.array([[1.0, 0.1, 0.02 * k] for k in range(1, 7)])  # six distinct steps
+    motion = step_homographies(motions_of_steps(moves), GRID)  # (6, 3, 3): frame i -> i + 1
+    maps = alignment_homographies(history, 3, motion)  # (3, 4, 3, 3)
+    for k in range(1, 4):
+        for j in range(4):
+            expected = np.eye(3)
+            for i in range(j, 3 + k):  # frame j -> frame 3 + k, one step after another
+                expected = motion[i] @ expected
+            np.testing.assert_allclose(maps[k - 1, j], expected / expected[2, 2], atol=1e-9)
+
+
 def test_alignment_from_a_given_motion_equals_the_estimated_alignment_it_repeats() -> None:
-    rng = np.random.default_rng(0)
-    history = rng.integers(0, 18, size=(4, *GRID), dtype=np.uint8)
+    history, _ = drive(0, 4, (48, 48, 8))  # a drive through boxes: the pairs move
     pairs = history_homographies(history)  # (4, 3, 3), entry 0 the identity
+    assert not np.allclose(pairs[1:], np.eye(3), atol=1e-3)
     motion = np.concatenate([pairs[1:], np.repeat(pairs[-1:], 3, axis=0)])  # (6, 3, 3)
     np.testing.assert_allclose(
         alignment_homographies(history, 3, motion), alignment_homographies(history, 3), atol=1e-9

@@ -538,3 +538,40 @@ def test_the_planning_head_keeps_its_best_validated_weights(trained: Path, datas
         assert torch.equal(value, kept[name]), name
     # the fusion's own scores are those of the weights it was validated with, untouched
     assert worse["miou"] == first["miou"]
+    # a resumed run holds the head its checkpoint kept, at the L2 the checkpoint records
+    stage.resumed({"planning_l2": first["planning_l2"] / 2})
+    with torch.no_grad():
+        for p in model.planning.parameters():
+            p.add_(torch.randn_like(p))
+        again = stage.validate(stage.module, batches)
+    assert again["planning_l2"] == first["planning_l2"] / 2
+    for name, value in model.planning.state_dict().items():
+        assert torch.equal(value, kept[name]), name
+
+
+def test_a_past_pose_model_trains_on_the_poses_and_keeps_its_stages_on_them(
+    trained: Path, dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from fsfnet.data.loader import collate
+    from fsfnet.train.stages import FusionStage, PredictorStage
+
+    model = FSFNet.load(trained / "fusion" / "best.pt", "cpu")
+    model.cfg.data.past_poses = True
+    batch = collate([OccWindows(dataset, "train", grid=GRID)[i] for i in range(2)])
+    past = batch["rel_motion"].numpy()[:, :3]
+    history = batch["history"].long()
+    inputs = FusionStage(model, torch.device("cpu")).inputs(batch)
+    bev = model.bev_forecast(batch["history"].numpy(), past_motion=past)
+    assert torch.equal(inputs["bev_labels"], torch.from_numpy(bev).long())
+    _, quality = model.vq_forecast_with_quality(history, past)
+    torch.testing.assert_close(inputs["quality"], quality, atol=1e-3, rtol=0)
+    codes, _ = PredictorStage(model, torch.device("cpu"))._window_codes(batch)
+    expected, _ = model.vq.target_codes(history, batch["future"].long(), past)
+    assert torch.equal(codes["history_codes"].long(), expected["history_codes"])
+    # a stage does not start from one trained on another ego motion
+    out = tmp_path / "mixed"
+    for stage in ("tokenizer", "predictor"):
+        shutil.copytree(trained / stage, out / stage)
+    args = ["train", "--data", str(dataset), "--stage", "fusion", "--out", str(out), *SMALL]
+    assert main([*args, "--set", "data.past_poses=true"]) == 2
+    assert "data.past_poses=False" in capsys.readouterr().err

@@ -369,7 +369,7 @@ def validation_summary(checkpoint: Path) -> str:
     fused, bev, vq = metrics["miou"], metrics["bevflow_miou"], metrics["vq_miou"]
     line = (
         f"validation (mean over horizons) of the kept fusion checkpoint (step {step}): "
-        f"FSF-Net mIoU {fused:.2f}, BEV-Flow {bev:.2f}, VQ-Mamba {vq:.2f}"
+        f"FSF-Net mIoU {fused:.2f}, its BEV-flow input {bev:.2f}, VQ-Mamba {vq:.2f}"
     )
     if step == 0 or fused <= bev:
         line += (

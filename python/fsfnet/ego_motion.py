@@ -14,8 +14,9 @@ The extrapolation works on the ego's own step between two frames: forward and le
 distance and turn (metres, radians) in the earlier frame's ego coordinates. Each future step
 is the last step plus, per step ahead, the last change of step (constant acceleration and
 constant change of turn rate); the forward distance never changes sign (a braking ego stops,
-it does not reverse), which measured 1.1 mIoU better at Next-4. With one past step it is the
-constant-velocity forecast.
+it does not reverse), which measured 1.1 mIoU better at Next-4, and an ego that has stopped
+so stands: no sideways move, no turn. With one past step it is the constant-velocity
+forecast.
 
 Conventions (docs/contracts.md): ``rel[t] = inv(E[t + 1]) @ E[t]`` maps static points from
 ego frame t to ego frame t + 1; a step's ego increment is its inverse.
@@ -24,6 +25,7 @@ ego frame t to ego frame t + 1; a step's ego increment is its inverse.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from numbers import Integral
 
 import numpy as np
 
@@ -71,15 +73,17 @@ def future_motion(past: np.ndarray, steps: int) -> np.ndarray:
         )
     if not np.all(np.isfinite(past)):
         raise InputError("past ego motion: expected finite values, found NaN or inf")
-    if not isinstance(steps, int) or steps < 1:
+    if not isinstance(steps, Integral) or isinstance(steps, bool) or steps < 1:
         raise InputError(f"steps must be an int >= 1, got {steps!r}")
     moves = ego_steps(past)  # (..., P, 3)
     last = moves[..., -1, :]
     change = last - moves[..., -2, :] if past.shape[-3] > 1 else np.zeros_like(last)
+    steps = int(steps)
     ahead = np.arange(1, steps + 1, dtype=np.float64)[:, None]  # (steps, 1)
     coming = last[..., None, :] + ahead * change[..., None, :]  # (..., steps, 3)
     sign = np.where(last[..., None, 0] < 0, -1.0, 1.0)
-    coming[..., 0] = sign * np.maximum(sign * coming[..., 0], 0.0)  # never reverse
+    stopped = sign * coming[..., 0] <= 0  # (..., steps): the forward distance ran out
+    coming[stopped] = 0.0  # a stopped ego stands: no reversing, sliding or turning
     return motions_of_steps(coming)
 
 

@@ -403,7 +403,10 @@ def draw_examples(
                 ego_poses=sample.get("ego_poses"),
             )
         )
-        sources = ("bevflow", "vq-mamba", "fsfnet")
+        # the BEV flow FSF-Net read: the past-pose one where it was scored (a model with
+        # data.past_poses reads it), else the paper's
+        bev_row = "bevflow-poses" if "bevflow-poses" in example.labels else "bevflow"
+        sources = (bev_row, "vq-mamba", "fsfnet")
         if all(k in example.labels for k in sources):
             bev, vq, fused = (example.labels[k] for k in sources)
             path = out / f"{name}_sources.png"

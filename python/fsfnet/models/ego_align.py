@@ -89,6 +89,8 @@ def align_history(
     column at that cell).
     """
     b, t, x, y, _ = history.shape
+    if motion is not None and motion.shape[0] != b:
+        raise ValueError(f"motion holds {motion.shape[0]} windows for {b} histories")
     frames = np.empty((b, steps, *history.shape[1:]), dtype=np.uint8)
     covered = np.empty((b, steps, t, x, y), dtype=bool)
     inside = np.zeros((x, y, 1), dtype=np.uint8)  # any label but free

@@ -94,6 +94,18 @@ def _start_state(model: nn.Module, payload: dict[str, Any], stage: str) -> dict[
     return {**payload, "model": state}
 
 
+def _check_same_ego_motion(cfg: FSFNetConfig, payload: dict[str, Any], path: Path) -> None:
+    """A stage starts from one trained on the same ego motion (``data.past_poses``): the
+    predictor's inputs, the fusion's BEV flow and VQ-Mamba's alignment all follow it."""
+    theirs = bool(payload.get("config", {}).get("data", {}).get("past_poses", False))
+    if theirs != cfg.data.past_poses:
+        raise CheckpointError(
+            f"{path} was trained with data.past_poses={theirs}, this run has "
+            f"{cfg.data.past_poses}: train every stage on one ego motion (--set "
+            f"data.past_poses={str(theirs).lower()} to continue from it)"
+        )
+
+
 def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, FitResult]:
     """Train the named stages in order into ``run.out``; return each stage's result."""
     from fsfnet.data.loader import WindowDataset, make_loader
@@ -174,7 +186,9 @@ def _stage_trainer(
                 f"stage {stage_name!r} starts from {start}, which does not exist: "
                 f"train the {STAGES[STAGES.index(stage_name) - 1]!r} stage first"
             )
-        load_weights(model, _start_state(model, load_checkpoint(start), stage_name), start)
+        payload = load_checkpoint(start)
+        _check_same_ego_motion(cfg, payload, start)
+        load_weights(model, _start_state(model, payload, stage_name), start)
     stage = STAGE_TYPES[stage_name](model, ctx.device)
     stage.begin()
     return Trainer(stage, *trainer_args)

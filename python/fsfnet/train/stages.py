@@ -572,6 +572,21 @@ class FusionStage(Stage):
             **_scores(vq_m, "vq_"),
         }
 
+    def after_validation(self) -> None:
+        """In a distributed run, every process takes the planning head the main process
+        kept (:meth:`_keep_best_planning` ran there alone)."""
+        if self.cfg.train.planning_keep_best and dist.is_available() and dist.is_initialized():
+            for tensor in self.model.planning.state_dict().values():
+                dist.broadcast(tensor, src=0)
+
+    def resumed(self, metrics: dict[str, float]) -> None:
+        """A resumed run's planning head is the one its checkpoint kept, at the validation L2
+        the checkpoint records (checkpoints are written right after a validation)."""
+        if self.cfg.train.planning_keep_best and "planning_l2" in metrics:
+            head = self.model.planning.state_dict()
+            state = {k: v.detach().clone() for k, v in head.items()}
+            self._best_planning = (float(metrics["planning_l2"]), state)
+
     def _keep_best_planning(self, l2: float) -> float:
         """``train.planning_keep_best``: remember the planning head's weights when ``l2``, its
         validation L2, is the lowest so far, else put the remembered ones back; returns the

@@ -66,6 +66,14 @@ class Stage:
         (none by default)."""
         return {}
 
+    def after_validation(self) -> None:
+        """Called on every process after each validation (which runs on the main one only):
+        where the stage changed weights while validating, it shares them here."""
+
+    def resumed(self, metrics: dict[str, float]) -> None:
+        """Called when a run resumes, with the validation metrics of the checkpoint it
+        resumes from."""
+
     score_name = "miou"  # names the rule of :meth:`score` in checkpoints
 
     def score(self, metrics: dict[str, float]) -> float | None:
@@ -252,6 +260,7 @@ class Trainer:
         self.best_score = extra.get("best_score") if same_rule else None
         if "torch_rng" in extra:  # random voxel subsets, code restarts: continue the same stream
             torch.set_rng_state(extra["torch_rng"])
+        self.stage.resumed(payload.get("metrics") or {})
 
     def fit(
         self,
@@ -417,6 +426,7 @@ class Trainer:
                 }
             )
         self.ctx.barrier()
+        self.stage.after_validation()
         return metrics
 
     def _checkpoint(self, metrics: dict[str, float], epoch_end: bool = True) -> Path:
