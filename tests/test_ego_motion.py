@@ -12,12 +12,18 @@ from fsfnet.ego_motion import (
     ego_steps,
     future_motion,
     motions_of_steps,
+    past_positions,
     step_homographies,
     window_homographies,
 )
 from fsfnet.errors import InputError
 from fsfnet.evaluate.methods import build_method
-from fsfnet.geometry import homography_from_motion, relative_motions, yaw_pose
+from fsfnet.geometry import (
+    homography_from_motion,
+    relative_motions,
+    trajectory_in_frame,
+    yaw_pose,
+)
 from fsfnet.models.ego_align import align_history, alignment_homographies, history_homographies
 from fsfnet.models.fsfnet import FSFNet
 from fsfnet.testing import drive
@@ -72,6 +78,15 @@ def test_a_braking_ego_stops_and_then_stands() -> None:
     np.testing.assert_allclose(coming[1:], 0.0, atol=1e-12)  # no reversing, sliding, turning
     backing = motions_of_steps(np.array([[-1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]]))
     np.testing.assert_allclose(ego_steps(future_motion(backing, 2))[:, 0], [0.0, 0.0], atol=1e-12)
+
+
+def test_past_positions_are_the_history_trajectory_of_the_poses() -> None:
+    poses = _accelerating(5, yaw=0.7)
+    poses[2] = yaw_pose(3.0, 2.5, 0.9)  # one frame off the line, turned
+    expected = trajectory_in_frame(poses[:4], 3)  # (4, 2), what a sample's history_traj is
+    np.testing.assert_allclose(
+        past_positions(relative_motions(poses[:4])[None])[0], expected, atol=1e-5
+    )
 
 
 def test_bad_past_motion_is_refused() -> None:
@@ -155,6 +170,11 @@ def test_the_model_extrapolates_the_past_motion_it_is_given() -> None:
     # one sequence takes (H - 1, 4, 4); the full forecast runs with it
     one = model.forecast(history[0], past_motion=past[0])
     assert one.shape == (4, *GRID) and one.dtype == np.uint8
+    # the planning head reads the past positions the poses give, as history_traj would
+    traj = past_positions(past)[0]
+    _, planned = model.forecast(history[0], return_traj=True, past_motion=past[0])
+    _, given = model.forecast(history[0], return_traj=True, history_traj=traj, past_motion=past[0])
+    np.testing.assert_array_equal(planned, given)
 
 
 def test_the_model_warns_without_past_motion_and_checks_its_shape() -> None:

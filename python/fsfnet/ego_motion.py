@@ -108,3 +108,19 @@ def window_homographies(
         raise InputError(f"past ego motion must be (B, P, 4, 4) here, got {past.shape}")
     coming = future_motion(past, steps)
     return step_homographies(np.concatenate([past, coming], axis=1), grid, voxel_size)
+
+
+def past_positions(past: np.ndarray) -> np.ndarray:
+    """The history's ego positions float32 ``(B, P + 1, 2)`` in the last frame's ego frame
+    (a sample's ``history_traj``) from its past relative motions ``(B, P, 4, 4)``: the origin
+    of ego frame t carried by ``rel[P - 1] @ ... @ rel[t]``; the last row is 0."""
+    past = np.asarray(past, dtype=np.float64)
+    if past.ndim != 4 or past.shape[-2:] != (4, 4):
+        raise InputError(f"past ego motion must be (B, P, 4, 4) here, got {past.shape}")
+    b, p = past.shape[:2]
+    out = np.zeros((b, p + 1, 2), dtype=np.float32)
+    chain = np.tile(np.eye(4), (b, 1, 1))  # ego frame t -> ego frame P
+    for t in range(p - 1, -1, -1):
+        chain = chain @ past[:, t]
+        out[:, t] = chain[:, :2, 3]
+    return out

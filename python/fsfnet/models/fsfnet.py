@@ -34,7 +34,7 @@ from torch import Tensor, nn
 from fsfnet import bevflow
 from fsfnet.arrays import host
 from fsfnet.config import STAGES, FSFNetConfig
-from fsfnet.ego_motion import future_motion
+from fsfnet.ego_motion import future_motion, past_positions
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.labels import FREE, NUM_LABELS
 from fsfnet.models import checkpoint as checkpoint_file
@@ -179,7 +179,8 @@ class FSFNet(nn.Module):
         for tensor input. With ``return_traj`` it returns ``(labels, traj)``, traj float32
         (F, 2) or (B, F, 2) in metres from the planning head, fed with ``history_traj`` ((H, 2)
         or (B, H, 2), the ego's past positions in the last frame's ego frame) or, without it,
-        with the past positions :func:`estimate_history_traj` finds in the frames.
+        with those of ``past_motion`` or else the ones :func:`estimate_history_traj` finds in
+        the frames.
         ``variant`` picks an ablation (see the module doc); only ``fsfnet`` plans.
         ``past_motion`` ((H - 1, 4, 4) or (B, H - 1, 4, 4), ``rel_motion[:H - 1]`` of a
         sample) is the ego motion of the history, for a model with ``data.past_poses``: the
@@ -189,11 +190,14 @@ class FSFNet(nn.Module):
         """
         self.check_variant(variant)
         frames, single = self._history_batch(history)
+        past = self._past_motion(past_motion, frames.shape[0], single)
         traj_in = None
         if return_traj:
             if variant != "fsfnet":
                 raise InputError(f"return_traj needs variant 'fsfnet', got {variant!r}")
-            if history_traj is None:
+            if history_traj is None and past is not None:
+                traj_in = past_positions(past)  # where the poses put the ego, exactly
+            elif history_traj is None:
                 traj_in = estimate_history_traj(frames)
             else:
                 traj_in = _as_numpy(history_traj, "history_traj").astype(np.float32)
@@ -202,7 +206,6 @@ class FSFNet(nn.Module):
         if ego_motion is not None:
             motion = _as_float64(ego_motion, "ego_motion")
             motion = motion[None] if single else motion
-        past = self._past_motion(past_motion, frames.shape[0], single)
         labels, traj = self._run(frames, variant, motion, traj_in, past)
 
         if isinstance(history, Tensor):
