@@ -90,6 +90,7 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
         rows.append(
             _row(preset, f"train {name} (batch {cfg.train.batch_size})", seconds, gflop, peak)
         )
+    rows.append(_unet_alone(preset, model, cfg, repeats, peak))
     model.eval()
     history = windows[0]["history"]
     # the path the model runs: the window's past ego motion when it reads the poses
@@ -98,6 +99,26 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
     gflop = _flops(lambda: model.forecast(history, past_motion=past))
     rows.append(_row(preset, "FSFNet.forecast (1 sequence)", seconds, gflop, peak))
     return rows
+
+
+def _unet_alone(
+    preset: str, model: FSFNet, cfg: FSFNetConfig, repeats: int, peak: float
+) -> tuple[str, ...]:
+    """The fusion's U-Net alone, forward + backward on the maps of one batch (a baseline for
+    the fusion step: what its convolutions cost without the per-voxel work around them)."""
+    fusion = model.fusion
+    x, y, _ = cfg.data.grid
+    maps = cfg.train.batch_size * cfg.data.future
+    first = fusion.unet.stem.layers[0]
+    assert isinstance(first, torch.nn.Conv2d)
+    inputs = torch.randn(maps, first.in_channels, x, y)  # (N, Z * D + Q, X, Y), as folded
+    bias = fusion.horizon_embed(torch.arange(cfg.data.future).repeat(cfg.train.batch_size))
+
+    def step() -> None:
+        fusion.unet(inputs, bias.detach()).sum().backward()
+
+    seconds = _median_seconds(step, repeats)
+    return _row(preset, f"fusion U-Net alone ({maps} maps)", seconds, _flops(step), peak)
 
 
 def _row(preset: str, what: str, seconds: float, gflop: float, peak: float) -> tuple[str, ...]:
