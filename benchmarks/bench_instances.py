@@ -18,7 +18,12 @@ by its true velocity of the last frame pair (``bound-cv``: no forecast of consta
 can beat it) or to its true future pose (``bound-future``: no forecast on BEV flow's ego
 motion can); the rest is the plain warp of the last frame without those objects.
 
+With ``--ego poses`` every row of the synthetic towns warps by the ego motion of the past
+poses at constant acceleration (``fsfnet.ego_motion.future_motion``, the demo model's), not
+BEV flow's estimate; the street world has no poses and keeps the estimate.
+
     python benchmarks/bench_instances.py [--scenes 3] [--frames 14] [--grid 200 200 16]
+        [--ego estimated|poses]
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ import numpy as np
 
 from fsfnet import bevflow
 from fsfnet.data.synth import SceneData, SynthConfig, make_scene
-from fsfnet.geometry import pixel_to_metric
+from fsfnet.ego_motion import future_motion, step_homographies
+from fsfnet.geometry import pixel_to_metric, relative_motions
 from fsfnet.labels import FREE, MOVABLE_CLASSES, VOXEL_SIZE
 from fsfnet.testing import street_sequences
 
@@ -38,10 +44,19 @@ STATIC = [c for c in range(17) if c not in MOVABLE_CLASSES]
 STEPS = 4
 
 
-def forecast(method: str, history: np.ndarray) -> np.ndarray:
+def forecast(method: str, history: np.ndarray, ego: np.ndarray | None = None) -> np.ndarray:
+    """``ego``: the future relative ego motions (STEPS, 4, 4) to warp by, or None (BEV
+    flow's estimate)."""
     if method == "copy":
         return np.repeat(history[-1:], STEPS, 0)
-    return bevflow.forecast(history, STEPS, motion=method)  # type: ignore[arg-type]
+    kwargs = {} if ego is None else {"ego_motion": ego}
+    return bevflow.forecast(history, STEPS, motion=method, **kwargs)  # type: ignore[arg-type]
+
+
+def pose_motion(scene: SceneData, last: int) -> np.ndarray:
+    """The future ego motion (STEPS, 4, 4) the past poses of the history ending at ``last``
+    extrapolate (constant acceleration)."""
+    return future_motion(relative_motions(scene.poses[last - 3 : last + 1]), STEPS)
 
 
 def score(windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -77,9 +92,9 @@ def planar(x: float, y: float, yaw: float) -> np.ndarray:
     return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
 
 
-def bounds(scene: SceneData, last: int) -> dict[str, np.ndarray]:
+def bounds(scene: SceneData, last: int, poses: bool = False) -> dict[str, np.ndarray]:
     """The ``bound-cv`` and ``bound-future`` forecasts of the history ending at frame
-    ``last`` (module docstring)."""
+    ``last`` (module docstring); ``poses``: on the past poses' ego motion."""
     history = scene.semantics[last - 3 : last + 1].copy()
     grid = history.shape[1:]
     pose = scene.poses[last]
@@ -104,7 +119,13 @@ def bounds(scene: SceneData, last: int) -> dict[str, np.ndarray]:
         if voxels.any():
             movers.append((agent, voxels))
             history[-1][voxels] = FREE
-    rest = bevflow.forecast(history, STEPS, ego_motion=np.repeat(pair[None], STEPS, 0))
+    steps = np.repeat(pair[None], STEPS, 0)  # (STEPS, 3, 3): frame k - 1 -> frame k
+    if poses:
+        steps = step_homographies(pose_motion(scene, last), grid)
+    rest = bevflow.forecast(history, STEPS, ego_motion=steps)
+    ahead = [np.eye(3)]
+    for k in range(STEPS):
+        ahead.append(steps[k] @ ahead[-1])  # the last frame -> future frame k + 1
     out = {"bound-cv": rest, "bound-future": rest.copy()}
     to_metric = pixel_to_metric(grid)
     for agent, voxels in movers:
@@ -116,7 +137,7 @@ def bounds(scene: SceneData, last: int) -> dict[str, np.ndarray]:
             for name, pose in (("bound-cv", constant), ("bound-future", track[last + k])):
                 motion = np.linalg.inv(ego) @ planar(*pose) @ np.linalg.inv(planar(*track[last]))
                 h = np.linalg.inv(to_metric) @ (motion @ ego) @ to_metric
-                p = np.linalg.matrix_power(pair, k) @ h @ pixels
+                p = ahead[k] @ h @ pixels
                 u, v = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
                 ok = (v >= 0) & (v < grid[0]) & (u >= 0) & (u < grid[1])
                 out[name][k - 1, v[ok], u[ok], z[ok]] = agent.label
@@ -147,9 +168,14 @@ def report(
     name: str,
     windows: list[tuple[np.ndarray, np.ndarray]],
     bounds: dict[str, list[np.ndarray]] | None = None,
+    egos: list[np.ndarray] | None = None,
 ) -> None:
+    """``egos``: per window the future ego motion to warp by (None: BEV flow's estimate)."""
+    ego: list[np.ndarray | None] = list(egos) if egos is not None else [None] * len(windows)
     tables = {
-        method: score([(h, f, forecast(method, h)) for h, f in windows])
+        method: score(
+            [(h, f, forecast(method, h, e)) for (h, f), e in zip(windows, ego, strict=True)]
+        )
         for method in ("copy", "last-pair", "instances")
     }
     for method, forecasts in (bounds or {}).items():
@@ -162,7 +188,9 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=3)
     parser.add_argument("--frames", type=int, default=14)
     parser.add_argument("--grid", type=int, nargs=3, default=[200, 200, 16])
+    parser.add_argument("--ego", choices=("estimated", "poses"), default="estimated")
     args = parser.parse_args()
+    poses = args.ego == "poses"
     grid = tuple(args.grid)
     worlds = {
         "synthetic town (the generator's defaults)": {},
@@ -175,8 +203,10 @@ def main() -> None:
         windows = [
             (s.semantics[t - 3 : t + 1], s.semantics[t + 1 : t + 1 + STEPS]) for s, t in lasts
         ]
-        per_window = [bounds(s, t) for s, t in lasts]
-        report(name, windows, {key: [b[key] for b in per_window] for key in per_window[0]})
+        per_window = [bounds(s, t, poses) for s, t in lasts]
+        egos = [pose_motion(s, t) for s, t in lasts] if poses else None
+        keys = per_window[0]
+        report(name, windows, {key: [b[key] for b in per_window] for key in keys}, egos)
     sequences = [s for seed in range(args.scenes) for s in street_sequences(grid, 16, seed)]
     report("street world built here", sequences)
 
