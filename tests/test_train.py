@@ -547,6 +547,20 @@ def test_the_planning_head_keeps_its_best_validated_weights(trained: Path, datas
     assert again["planning_l2"] == first["planning_l2"] / 2
     for name, value in model.planning.state_dict().items():
         assert torch.equal(value, kept[name]), name
+    # a head better by less than the margin does not replace the kept one; one clearly better does
+    from fsfnet.train.stages import PLANNING_KEEP_MARGIN
+
+    assert 0 < PLANNING_KEEP_MARGIN < 0.1
+    slightly = 0.5 * (1 - PLANNING_KEEP_MARGIN / 2)
+    stage.resumed({"planning_l2": 0.5})
+    stage_state = {k: v.clone() for k, v in model.planning.state_dict().items()}
+    with torch.no_grad():
+        for p in model.planning.parameters():
+            p.add_(1.0)
+    assert stage._keep_best_planning(slightly) == 0.5
+    assert all(torch.equal(v, stage_state[k]) for k, v in model.planning.state_dict().items())
+    clearly = 0.5 * (1 - 2 * PLANNING_KEEP_MARGIN)
+    assert stage._keep_best_planning(clearly) == clearly
 
 
 def test_a_past_pose_model_trains_on_the_poses_and_keeps_its_stages_on_them(

@@ -38,6 +38,10 @@ if TYPE_CHECKING:
     from fsfnet.models.tokenizer import Tokenizer
 
 M = TypeVar("M", bound=nn.Module)
+# A planning head replaces the kept one only if its validation L2 is this share lower: a
+# validation of a few windows cannot tell 0.2 % from noise (measured: a head kept for 0.2 %
+# was 0.1 m worse than its constant-acceleration start on the test scenes).
+PLANNING_KEEP_MARGIN = 0.02
 T = TypeVar("T")
 
 
@@ -589,10 +593,10 @@ class FusionStage(Stage):
 
     def _keep_best_planning(self, l2: float) -> float:
         """``train.planning_keep_best``: remember the planning head's weights when ``l2``, its
-        validation L2, is the lowest so far, else put the remembered ones back; returns the
-        L2 of the weights the head now holds."""
+        validation L2, is the lowest so far by :data:`PLANNING_KEEP_MARGIN`, else put the
+        remembered ones back; returns the L2 of the weights the head now holds."""
         head = self.model.planning
-        if self._best_planning is None or l2 < self._best_planning[0]:
+        if self._best_planning is None or l2 < (1 - PLANNING_KEEP_MARGIN) * self._best_planning[0]:
             state = {k: v.detach().clone() for k, v in head.state_dict().items()}
             self._best_planning = (l2, state)
             return l2
