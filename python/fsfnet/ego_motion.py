@@ -24,13 +24,22 @@ ego frame t to ego frame t + 1; a step's ego increment is its inverse.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from numbers import Integral
+from typing import Any
 
 import numpy as np
 
+from fsfnet.arrays import host
 from fsfnet.errors import InputError
 from fsfnet.geometry import VOXEL_SIZE, homography_from_motion
+
+
+def past_ego_motion(batch: Mapping[str, Any], history: int) -> np.ndarray:
+    """A batch's past ego motion ``rel_motion[:, :H - 1]``, float64 ``(B, H - 1, 4, 4)``."""
+    if "rel_motion" not in batch:
+        raise InputError("past ego poses need batch['rel_motion'] (B, H + F - 1, 4, 4)")
+    return np.asarray(host(batch["rel_motion"]), dtype=np.float64)[:, : history - 1]
 
 
 def ego_steps(rel: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from fsfnet.arrays import host
-from fsfnet.ego_motion import future_motion
+from fsfnet.ego_motion import future_motion, past_ego_motion
 from fsfnet.errors import InputError
 
 if TYPE_CHECKING:
@@ -74,13 +74,6 @@ def history_of(batch: dict[str, Any]) -> np.ndarray:
     if history.ndim != 5 or history.dtype != np.uint8:
         raise InputError(f"batch['history'] must be uint8 (B, H, X, Y, Z), got {history.shape}")
     return history
-
-
-def past_ego_motion(batch: dict[str, Any], history: int) -> np.ndarray:
-    """The batch's past ego motion ``rel_motion[:, :H-1]``, float64 (B, H - 1, 4, 4)."""
-    if "rel_motion" not in batch:
-        raise InputError("past ego poses need batch['rel_motion'] (B, H + F - 1, 4, 4)")
-    return np.asarray(batch["rel_motion"], dtype=np.float64)[:, : history - 1]
 
 
 def future_ego_motion(batch: dict[str, Any], history: int) -> np.ndarray:

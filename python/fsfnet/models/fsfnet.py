@@ -287,12 +287,12 @@ class FSFNet(nn.Module):
                     stacklevel=3,
                 )
             return None
-        past = _as_float64(past_motion, "past_motion")
-        past = past[None] if single else past
+        given = _as_float64(past_motion, "past_motion")
+        past = given[None] if single else given
         if past.shape != (batch, steps, 4, 4):
             raise InputError(
                 f"past_motion must be ({steps}, 4, 4) per sequence (rel_motion[:H - 1]), got "
-                f"{_as_float64(past_motion, 'past_motion').shape} for {batch} sequence(s)"
+                f"{given.shape} for {batch} sequence(s)"
             )
         if not np.all(np.isfinite(past)):
             raise InputError("past_motion: expected finite values, found NaN or inf")

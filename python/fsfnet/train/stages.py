@@ -23,9 +23,8 @@ from torch import nn
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from fsfnet.arrays import host
 from fsfnet.data.loader import collate
-from fsfnet.errors import InputError
+from fsfnet.ego_motion import past_ego_motion
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.fusion import window_reconstruction
 from fsfnet.train.low_trust import WindowKey, low_trust_world
@@ -131,15 +130,15 @@ def _labels(batch: dict[str, Any], key: str, device: torch.device) -> torch.Tens
     return torch.as_tensor(batch[key]).to(device=device, dtype=torch.long)
 
 
-def _past_motion(batch: dict[str, Any], cfg: FSFNetConfig) -> np.ndarray | None:
-    """The batch's past relative ego motions (B, H - 1, 4, 4) for a model with
-    ``data.past_poses``, else None (the model estimates them from the frames)."""
+def _past_motion(
+    batch: dict[str, Any], cfg: FSFNetConfig, rows: list[int] | None = None
+) -> np.ndarray | None:
+    """The past relative ego motions (B, H - 1, 4, 4) of the batch (of its ``rows``) for a
+    model with ``data.past_poses``, else None (the model estimates them from the frames)."""
     if not cfg.data.past_poses:
         return None
-    if "rel_motion" not in batch:
-        raise InputError("data.past_poses needs the samples' rel_motion (B, H + F - 1, 4, 4)")
-    history = cfg.data.history
-    return np.asarray(host(batch["rel_motion"]), dtype=np.float64)[:, : history - 1]
+    past = past_ego_motion(batch, cfg.data.history)
+    return past if rows is None else past[rows]
 
 
 def _keys(batch: dict[str, Any]) -> list[WindowKey]:
@@ -292,9 +291,9 @@ class PredictorStage(Stage):
         def compute(rows: list[int]) -> list[tuple[dict[str, torch.Tensor], torch.Tensor]]:
             history = _labels(batch, "history", self.device)[rows]
             future = _labels(batch, "future", self.device)[rows]
-            past = _past_motion(batch, self.cfg)
-            past = None if past is None else past[rows]
-            inputs, targets = self.vq.target_codes(history, future, past)
+            inputs, targets = self.vq.target_codes(
+                history, future, _past_motion(batch, self.cfg, rows)
+            )
             return [
                 (
                     {name: _compact(value[j]) for name, value in inputs.items()},
@@ -408,8 +407,7 @@ class FusionStage(Stage):
 
         def compute(rows: list[int]) -> list[np.ndarray]:
             frames = history[rows].to("cpu", torch.uint8).numpy()
-            past = _past_motion(batch, self.cfg)
-            past = None if past is None else past[rows]
+            past = _past_motion(batch, self.cfg, rows)
             return list(self.model.bev_forecast(np.ascontiguousarray(frames), past_motion=past))
 
         stacked = np.stack(self._cached(batch, compute, low, self._bev, self._bev_low))
@@ -436,10 +434,8 @@ class FusionStage(Stage):
         """Every row's cached ``FSFNet.fusion_latents`` (latents, trust maps)."""
 
         def compute(rows: list[int]) -> list[VQEntry]:
-            past = _past_motion(batch, self.cfg)
-            latents, quality = self.model.fusion_latents(
-                history[rows], None if past is None else past[rows]
-            )
+            past = _past_motion(batch, self.cfg, rows)
+            latents, quality = self.model.fusion_latents(history[rows], past)
             latents = None if latents is None else latents.cpu()
             quality = None if quality is None else quality.to("cpu", torch.float16)
             return [
@@ -587,9 +583,11 @@ class FusionStage(Stage):
         """A resumed run's planning head is the one its checkpoint kept, at the validation L2
         the checkpoint records (checkpoints are written right after a validation)."""
         if self.cfg.train.planning_keep_best and "planning_l2" in metrics:
-            head = self.model.planning.state_dict()
-            state = {k: v.detach().clone() for k, v in head.items()}
-            self._best_planning = (float(metrics["planning_l2"]), state)
+            self._best_planning = (float(metrics["planning_l2"]), self._planning_snapshot())
+
+    def _planning_snapshot(self) -> dict[str, torch.Tensor]:
+        """A copy of the planning head's weights."""
+        return {k: v.detach().clone() for k, v in self.model.planning.state_dict().items()}
 
     def _keep_best_planning(self, l2: float) -> float:
         """``train.planning_keep_best``: remember the planning head's weights when ``l2``, its
@@ -597,8 +595,7 @@ class FusionStage(Stage):
         remembered ones back; returns the L2 of the weights the head now holds."""
         head = self.model.planning
         if self._best_planning is None or l2 < (1 - PLANNING_KEEP_MARGIN) * self._best_planning[0]:
-            state = {k: v.detach().clone() for k, v in head.state_dict().items()}
-            self._best_planning = (l2, state)
+            self._best_planning = (l2, self._planning_snapshot())
             return l2
         head.load_state_dict(self._best_planning[1])
         return self._best_planning[0]
