@@ -13,6 +13,10 @@ Usage::
     python benchmarks/bench_step_efficiency.py                 # tiny and paper (~5 min)
     python benchmarks/bench_step_efficiency.py --presets tiny
     python benchmarks/bench_step_efficiency.py --presets tiny --scan loop fused  # before/after
+    python benchmarks/bench_step_efficiency.py --presets tiny --malloc default  # glibc as is
+
+The process's allocator is set as ``fsfnet train`` and ``fsfnet demo`` set it
+(:func:`fsfnet.allocator.keep_freed_memory`) unless ``--malloc default``.
 """
 
 from __future__ import annotations
@@ -144,7 +148,17 @@ def main() -> None:
         default=["auto"],
         help="selective-scan forms to compare (auto, loop, fused, ...), each a set of rows",
     )
+    parser.add_argument(
+        "--malloc",
+        choices=["keep", "default"],
+        default="keep",
+        help="keep: the training commands' allocator setting; default: glibc's own",
+    )
     args = parser.parse_args()
+    if args.malloc == "keep":
+        from fsfnet.allocator import keep_freed_memory
+
+        keep_freed_memory()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     peak = sgemm_gflops()
@@ -159,7 +173,7 @@ def main() -> None:
                 ]
     print(
         f"\nsingle-thread float32 torch.mm 512 x 512: {peak:.1f} GFLOP/s "
-        f"({args.threads} torch thread(s) for the rows)\n"
+        f"({args.threads} torch thread(s) for the rows, allocator: {args.malloc})\n"
     )
     print("| preset | what | ms | GFLOP | GFLOP/s | share of sgemm |")
     print("|---|---|---|---|---|---|")

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from fsfnet.errors import InputError
-from fsfnet.losses import lovasz_softmax
+from fsfnet.losses import lovasz_softmax, lovasz_softmax_flat
 from fsfnet.models.fusion import (
     FusionConfig,
     QualityFusion,
@@ -95,6 +95,80 @@ def test_every_parameter_gets_a_gradient() -> None:
     assert missing == [], missing
 
 
+def _plain_fusion_loss(
+    fusion: QualityFusion,
+    bev: torch.Tensor,
+    probs: torch.Tensor,
+    target: torch.Tensor,
+    quality: torch.Tensor,
+) -> torch.Tensor:
+    """Eq. 8-12 written out plainly, one gather per parameter and a dense one-hot F_p^T,
+    sharing only the fusion's modules (U-Net, head, embeddings) and class ranks."""
+    b, f, c, x, y, z = probs.shape
+    n = b * f
+    p = probs.movedim(2, -1).reshape(n, x, y, z, c)
+    lb, lv = bev.reshape(n, x, y, z), p.argmax(-1)
+    frame = torch.arange(f).repeat(b)
+    hz = frame[:, None, None, None].expand(n, x, y, z)
+    k = torch.arange(z).expand(n, x, y, z)
+    p_vq, p_bev = p.gather(-1, lv[..., None])[..., 0], p.gather(-1, lb[..., None])[..., 0]
+    q = quality.reshape(n, -1, x, y).permute(0, 2, 3, 1)[:, :, :, None, :]  # (N, X, Y, 1, Q)
+    assert fusion.gate_quality is not None
+
+    def gate(cls: torch.Tensor, which: int) -> torch.Tensor:
+        g = fusion.gate_pair[lb, lv, cls] + fusion.gate_confidence[cls, 0] * p_vq
+        g = g + fusion.gate_confidence[cls, 1] * p_bev + fusion.gate_height[cls, k]
+        g = g + fusion.gate_horizon[hz, cls] + (fusion.gate_quality[which][cls] * q).sum(-1)
+        return torch.sigmoid(g + fusion.cfg.gate_init)
+
+    alpha = fusion.class_weights(lv)[:, None, None, None, :]  # (N, 1, 1, 1, C)
+    onehot_b, onehot_v = F.one_hot(lb, c).float(), F.one_hot(lv, c).float()
+    fp = alpha * ((1 - gate(lb, 0))[..., None] * onehot_b + gate(lv, 1)[..., None] * onehot_v)
+    voxel = fusion.embed_probs(p) + fusion.embed_bev(lb) + fusion.embed_vq(lv)
+    voxel = voxel + fp @ fusion.embed_fused  # (N, X, Y, Z, D)
+    folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)
+    folded = torch.cat([folded, quality.reshape(n, -1, x, y)], dim=1)
+    features = fusion.unet(folded, fusion.horizon_embed(frame))
+    head = fusion.head(features).reshape(n, z, c, x, y).permute(0, 3, 4, 1, 2)
+    rows = (head + fusion.skip_scale * fp).reshape(-1, c)
+    labels = target.reshape(-1)
+    lovasz = lovasz_softmax_flat(rows.softmax(1), labels)
+    return F.cross_entropy(rows, labels) + fusion.cfg.lovasz_weight * lovasz
+
+
+def test_every_gradient_matches_the_fusion_written_out_plainly() -> None:
+    # The fusion's table lookups, fused cross-entropy and index_add_ backward against the
+    # equations done one gather at a time by autograd (trust maps on, Lovasz on all voxels).
+    torch.manual_seed(2)
+    cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True, lovasz_voxels=None)
+    fusion = QualityFusion(cfg, heights=16)
+    with torch.no_grad():
+        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
+            param.normal_()
+        assert fusion.gate_quality is not None
+        fusion.gate_quality.normal_()
+        fusion.gate_horizon.normal_()
+        fusion.rank_log_weight.normal_(std=0.5)
+        torch.nn.init.normal_(fusion.head.weight, std=0.1)
+    bev, probs, target = _inputs(b=2, f=3, x=8, y=6, seed=9)
+    quality = torch.rand(2, 3, 2, 8, 6, generator=torch.Generator().manual_seed(3))
+    grads = []
+    for plain in (False, True):
+        fusion.zero_grad()
+        if plain:
+            loss = _plain_fusion_loss(fusion, bev, probs, target, quality)
+        else:
+            loss = fusion(bev, probs, target, quality=quality)[1]["loss"]
+        loss.backward()
+        grads.append(
+            {name: p.grad.clone() for name, p in fusion.named_parameters() if p.grad is not None}
+        )
+    fast, plain_grads = grads
+    assert fast.keys() == plain_grads.keys() and "gate_quality" in fast
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(fast[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
     fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():
@@ -108,7 +182,7 @@ def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
     p_vq = probs_last.gather(-1, vq[..., None])[..., 0]
     p_bev = probs_last.gather(-1, bev[..., None])[..., 0]
     with torch.no_grad():  # the gate at the BEV label and at the VQ label
-        gates = fusion._gate(fusion._voxel_rows(bev, vq, horizon), p_vq, p_bev)
+        gates = fusion.gates(bev, vq, horizon, p_vq, p_bev).unbind(-1)
     for w in gates:
         assert w.shape == (b * f, x, y, z)
         assert float(w.min()) >= 0.0

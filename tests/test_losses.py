@@ -1,4 +1,5 @@
-"""Lovasz-softmax against the Lovasz extension computed from its definition."""
+"""Lovasz-softmax against the Lovasz extension computed from its definition; the fused
+cross-entropy against torch's."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from fsfnet import _bevflow
 from fsfnet.errors import InputError
-from fsfnet.losses import lovasz_grad, lovasz_softmax
+from fsfnet.losses import cross_entropy, lovasz_grad, lovasz_softmax
 
 
 def _extension_by_integral(errors: np.ndarray, fg: np.ndarray) -> float:
@@ -86,3 +88,47 @@ def test_all_classes_penalises_an_absent_class_and_shapes_are_checked() -> None:
     assert float(every) == pytest.approx((float(present) + 0.4) / 2, abs=1e-6)
     with pytest.raises(InputError, match="labels"):
         lovasz_softmax(probs, labels[:, :3])
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_fused_cross_entropy_equals_torch_in_value_and_gradient(weighted: bool) -> None:
+    # 1000 rows of 18 classes (blocks of the engine, and a partial one), scores up to +-30
+    gen = torch.Generator().manual_seed(0)
+    scores = torch.randn(1000, 18, generator=gen) * 10
+    labels = torch.randint(0, 18, (1000,), generator=gen)
+    weight = torch.rand(18, generator=gen) + 0.1 if weighted else None
+    pick = torch.randint(0, 1000, (300,), generator=gen)  # with repeats, as the tokenizer's
+    extra = torch.randn(300, 18, generator=gen)  # a second loss on the sample
+    grads = []
+    for fused in (True, False):
+        rows = scores.clone().requires_grad_()
+        if fused:
+            loss, sample = cross_entropy(rows, labels, weight, pick)
+        else:
+            loss, sample = F.cross_entropy(rows, labels, weight=weight), rows[pick]
+        assert sample is not None
+        torch.testing.assert_close(sample, scores[pick])
+        (2.5 * loss + (sample * extra).sum()).backward()
+        grads.append((loss.detach(), rows.grad))
+    (fused_loss, fused_grad), (torch_loss, torch_grad) = grads
+    torch.testing.assert_close(fused_loss, torch_loss)
+    torch.testing.assert_close(fused_grad, torch_grad, rtol=1e-5, atol=1e-7)
+
+
+def test_fused_cross_entropy_falls_back_and_refuses_a_second_backward() -> None:
+    scores, labels = torch.randn(6, 3), torch.tensor([0, 1, 2, 2, 1, 0])
+    with torch.no_grad():  # no gradient wanted: torch's own, the same value
+        loss, sample = cross_entropy(scores, labels)
+    assert sample is None
+    torch.testing.assert_close(loss, F.cross_entropy(scores, labels))
+    rows = scores.clone().requires_grad_()
+    loss, _ = cross_entropy(rows, labels)
+    loss.backward(retain_graph=True)
+    with pytest.raises(RuntimeError, match="ran twice"):
+        loss.backward()
+    with pytest.raises(InputError, match="labels: label 3 at row 1"):
+        cross_entropy(rows, torch.tensor([0, 3, 0, 0, 0, 0]))
+    with pytest.raises(InputError, match="labels: expected one label per row"):
+        _bevflow.softmax_cross_entropy(scores.numpy(), labels[:5].numpy())
+    with pytest.raises(InputError, match="scores: expected a \\(M, C\\) float32 array"):
+        _bevflow.softmax_cross_entropy(scores.double().numpy(), labels.numpy())

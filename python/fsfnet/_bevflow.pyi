@@ -20,6 +20,7 @@ __all__ = [
     "height_map",
     "selective_scan_backward",
     "selective_scan_forward",
+    "softmax_cross_entropy",
     "warp",
 ]
 
@@ -118,3 +119,16 @@ def selective_scan_backward(
 ]:
     """Gradients ``(u, delta, A, B, C)`` and ``(D, z, delta_bias)`` (None where not given) of
     :func:`selective_scan_forward`, given those of ``y`` and of the last state."""
+
+def softmax_cross_entropy(
+    scores: NDArray[np.float32],
+    labels: NDArray[np.int64],
+    weight: NDArray[np.float32] | None = None,
+    threads: int | None = None,
+) -> tuple[float, NDArray[np.float32]]:
+    """Fused softmax cross-entropy: ``(loss, grad)``.
+
+    ``scores``: ``(M, C)``; ``labels``: ``(M,)``, each in ``0..C``; ``weight``: ``(C,)``.
+    ``loss`` is the weighted mean over the rows (``torch.nn.functional.cross_entropy``), and
+    ``grad`` ``(M, C)`` its gradient in the scores.
+    """

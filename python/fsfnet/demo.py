@@ -105,10 +105,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     import torch
 
+    from fsfnet.allocator import keep_freed_memory
     from fsfnet.train.distributed import resolve_device
 
     resolve_device(args.device)  # an unavailable device fails now, not after the data
     torch.set_num_threads(args.threads)
+    keep_freed_memory()
     started = time.perf_counter()
     budget = args.minutes * 60.0
     out: Path = args.out

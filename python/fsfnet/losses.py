@@ -1,16 +1,82 @@
-"""Segmentation losses: Lovasz-softmax (Berman et al., CVPR 2018) and cross-entropy helpers.
+"""Segmentation losses: Lovasz-softmax (Berman et al., CVPR 2018) and a fused cross-entropy.
 
 Inputs follow ``torch.nn.functional.cross_entropy``: scores ``(b, k, ...)`` with the classes
 on dim 1 and labels ``(b, ...)`` int64. ``ignore`` (a label value) and ``mask`` (bool, like
-the labels, True = counted) drop voxels from a loss.
+the labels, True = counted) drop voxels from a loss. :func:`cross_entropy` takes score rows
+``(m, k)``, as channels-last logits hold them.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
+from fsfnet import _bevflow
 from fsfnet.errors import InputError
+
+
+def cross_entropy(
+    rows: Tensor, labels: Tensor, weight: Tensor | None = None, pick: Tensor | None = None
+) -> tuple[Tensor, Tensor | None]:
+    """``F.cross_entropy(rows, labels, weight)`` of score rows ``(m, k)`` and labels ``(m,)``,
+    and with ``pick`` (indices ``(n,)``) the rows ``rows[pick]``, for a second loss on a
+    sample of them (the Lovasz term); None without.
+
+    On a CPU, float32 rows that need a gradient take the engine's fused softmax
+    cross-entropy (``_bevflow.softmax_cross_entropy``): its one pass over the rows writes the
+    loss and its gradient, and the backward scales that gradient and adds the sample's into it
+    in place, where autograd would run a log-softmax backward and add a zero-filled ``(m, k)``
+    tensor for the sample (3-4 passes over the rows). Elsewhere torch's own. The fused path's
+    backward can run once (``retain_graph`` is refused).
+    """
+    fused = (
+        rows.device.type == "cpu"
+        and rows.dtype == torch.float32
+        and rows.requires_grad
+        and torch.is_grad_enabled()
+    )
+    if not fused:
+        return F.cross_entropy(rows, labels, weight=weight), None if pick is None else rows[pick]
+    loss, sample = _FusedCrossEntropy.apply(rows, labels, weight, pick)
+    return loss, sample
+
+
+class _FusedCrossEntropy(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: Any, rows: Tensor, labels: Tensor, weight: Tensor | None, pick: Tensor | None
+    ) -> tuple[Tensor, Tensor | None]:
+        loss, grad = _bevflow.softmax_cross_entropy(
+            rows.detach().numpy(),
+            labels.detach().to(torch.int64).numpy(),
+            weight=None if weight is None else weight.detach().float().contiguous().numpy(),
+            threads=torch.get_num_threads(),
+        )
+        ctx.grad = torch.from_numpy(grad)  # (m, k): consumed by the one backward
+        ctx.pick = pick
+        ctx.set_materialize_grads(False)
+        sample = None if pick is None else rows.detach()[pick]
+        return torch.tensor(loss, dtype=rows.dtype), sample
+
+    @staticmethod
+    def backward(ctx: Any, grad_loss: Tensor | None, grad_sample: Tensor | None) -> tuple[Any, ...]:
+        grad = ctx.grad
+        if grad is None:
+            raise RuntimeError(
+                "fsfnet.losses.cross_entropy: the fused cross-entropy's backward ran twice "
+                "(retain_graph): it consumes its saved gradient"
+            )
+        ctx.grad = None
+        if grad_loss is None:
+            grad.zero_()
+        else:
+            grad.mul_(grad_loss)
+        if grad_sample is not None:
+            grad.index_add_(0, ctx.pick, grad_sample)
+        return grad, None, None, None
 
 
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:

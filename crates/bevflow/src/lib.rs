@@ -14,6 +14,7 @@
 //! the engine without the GIL, and turns the errors into Python exceptions.
 
 pub mod components;
+pub mod cross_entropy;
 pub mod direct;
 pub mod dlt;
 pub mod error;

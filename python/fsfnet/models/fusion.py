@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -45,7 +46,7 @@ from torch import Tensor, nn
 
 from fsfnet.errors import InputError
 from fsfnet.labels import NUM_LABELS
-from fsfnet.losses import lovasz_softmax
+from fsfnet.losses import cross_entropy, lovasz_softmax_flat
 
 
 @dataclass
@@ -185,6 +186,32 @@ class _ConvBlock(nn.Module):
         return self.layers(x)
 
 
+class _RowLookup(torch.autograd.Function):
+    """``F.embedding(index, table)`` whose backward sums the rows' gradients with
+    ``index_add_`` (on a CPU 2-8x faster than ``embedding_dense_backward``, which sorts the
+    half million indices of a batch first)."""
+
+    @staticmethod
+    def forward(ctx: Any, table: Tensor, index: Tensor) -> Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = table.shape[0]
+        return F.embedding(index, table)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:
+        (index,) = ctx.saved_tensors
+        width = grad.shape[-1]
+        rows = grad.new_zeros(ctx.rows, width)
+        return rows.index_add_(0, index.reshape(-1), grad.reshape(-1, width)), None
+
+
+def _lookup(table: Tensor, index: Tensor) -> Tensor:
+    """Rows of ``table`` (R, W) at ``index`` (...) -> (..., W), differentiable in ``table``."""
+    if table.device.type == "cpu" and table.requires_grad and torch.is_grad_enabled():
+        return cast(Tensor, _RowLookup.apply(table, index))
+    return F.embedding(index, table)
+
+
 def _groups(channels: int) -> int:
     for groups in (8, 4, 2):
         if channels % groups == 0:
@@ -261,73 +288,62 @@ class QualityFusion(nn.Module):
         """Channels of :attr:`FusionOutput.features`."""
         return self.cfg.channels[0]
 
-    def _voxel_rows(self, bev: Tensor, vq: Tensor, horizon: Tensor) -> Tensor:
-        """Every parameter a voxel reads that depends only on its (horizon, height, BEV label,
-        VQ label), fetched in one table lookup: (N, X, Y, Z, 6 + 3 D) rows of
-
-        ``[gate logit at bev, at vq (pair + height + horizon terms), the confidence weights
-        of (p_vq, p_bev) in the bev gate, in the vq gate, embed_bev(bev) + embed_vq(vq),
-        embed_fused[bev], embed_fused[vq]]``.
-
-        One gather of 6 + 3 D floats per voxel (and one scatter in the backward) replaces a
-        dozen gathers of one to four floats, which cost most of the fusion's time per voxel.
-        """
-        c, d, z = NUM_LABELS, self.cfg.voxel_dim, bev.shape[-1]
-        frames = int(horizon.max()) + 1
-        label = torch.arange(c, device=bev.device)
+    def _gate_table(self, frames: int, z: int) -> Tensor:
+        """Every gate parameter a voxel reads, by (horizon, height, BEV label, VQ label), as
+        one table (F * Z * C * C, 2 * G): for the gate at the BEV label and at the VQ label,
+        the weights of the voxel's G gate features ``[1, p_vq(v), p_vq(b), q_1 .. q_Q]``
+        (:meth:`_gate_features`). One row lookup per voxel (and one ``index_add_`` in the
+        backward) replaces a dozen gathers of one to four floats."""
+        c = NUM_LABELS
+        label = torch.arange(c, device=self.gate_pair.device)
         b_idx, v_idx = label[:, None], label[None, :]  # the (BEV, VQ) pair as (C, C) grids
         height = self.gate_height.t()[None, :, :]  # (1, Z, C)
         frame = self.gate_horizon[:frames, None, :]  # (F, 1, C)
         at_bev = self.gate_pair[b_idx, v_idx, b_idx] + (height + frame)[..., :, None]
         at_vq = self.gate_pair[b_idx, v_idx, v_idx] + (height + frame)[..., None, :]
-        per_pair = torch.cat(
-            [
-                self.gate_confidence[:, None, :].expand(c, c, 2),
-                self.gate_confidence[None, :, :].expand(c, c, 2),
-                self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :],
-                self.embed_fused[:, None, :].expand(c, c, d),
-                self.embed_fused[None, :, :].expand(c, c, d),
-            ],
-            dim=-1,
-        )  # (C_bev, C_vq, 4 + 3 D)
-        table = torch.cat(
-            [at_bev[..., None], at_vq[..., None], per_pair.expand(frames, z, c, c, -1)], dim=-1
-        )  # (F, Z, C_bev, C_vq, 6 + 3 D)
-        slot = horizon[:, None, None, None] * z + torch.arange(z, device=bev.device)
-        index = (slot * c + bev) * c + vq  # (N, X, Y, Z)
-        return F.embedding(index, table.reshape(-1, table.shape[-1]))
+        bev_weights = [self.gate_confidence[:, None, :].expand(c, c, 2)]  # of the BEV class
+        vq_weights = [self.gate_confidence[None, :, :].expand(c, c, 2)]  # of the VQ class
+        if self.gate_quality is not None:
+            q = self.gate_quality.shape[-1]
+            bev_weights.append(self.gate_quality[0][:, None, :].expand(c, c, q))
+            vq_weights.append(self.gate_quality[1][None, :, :].expand(c, c, q))
+        per_pair = torch.stack([torch.cat(bev_weights, -1), torch.cat(vq_weights, -1)], dim=2)
+        constant = torch.stack([at_bev, at_vq], dim=-1)[..., None]  # (F, Z, C, C, 2, 1)
+        table = torch.cat([constant, per_pair.expand(frames, z, -1, -1, -1, -1)], dim=-1)
+        return table.reshape(frames * z * c * c, -1)  # (F * Z * C_bev * C_vq, 2 * G)
 
-    def _split_rows(self, rows: Tensor) -> tuple[Tensor, ...]:
-        """:meth:`_voxel_rows` cut into its fields (one ``split``: its backward is one
-        concatenation, where nine slices would each write a zero-filled copy of ``rows``)."""
-        d = self.cfg.voxel_dim
-        return rows.split([1, 1, 1, 1, 1, 1, d, d, d], dim=-1)
+    @staticmethod
+    def _gate_features(p_vq: Tensor, p_bev: Tensor, trust: Tensor | None) -> Tensor:
+        """A voxel's gate features (N, X, Y, Z, G): ``[1, p_vq(v), p_vq(b)]`` and, with the
+        trust maps ``trust`` (N, Q, X, Y), its column's ``q_1 .. q_Q``."""
+        parts = [torch.ones_like(p_vq)[..., None], p_vq[..., None], p_bev[..., None]]
+        if trust is not None:
+            z = p_vq.shape[-1]
+            q = trust.permute(0, 2, 3, 1)[:, :, :, None, :]  # (N, X, Y, 1, Q)
+            parts.append(q.expand(*q.shape[:3], z, q.shape[-1]))
+        return torch.cat(parts, dim=-1)
 
-    def _gate(
+    def gates(
         self,
-        rows: Tensor,
+        bev: Tensor,
+        vq: Tensor,
+        horizon: Tensor,
         p_vq: Tensor,
         p_bev: Tensor,
-        extra: tuple[Tensor, Tensor] | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """The two gates from a voxel's table rows and VQ-Mamba's probability of either label
-        (``extra``: more logits of either gate, from the trust maps)."""
-        at_bev, at_vq, bev_c0, bev_c1, vq_c0, vq_c1 = self._split_rows(rows)[:6]
-        p_vq, p_bev = p_vq[..., None], p_bev[..., None]
-        w_bev = (at_bev + bev_c0 * p_vq + bev_c1 * p_bev)[..., 0]
-        w_vq = (at_vq + vq_c0 * p_vq + vq_c1 * p_bev)[..., 0]
-        if extra is not None:
-            w_bev, w_vq = w_bev + extra[0], w_vq + extra[1]
-        return torch.sigmoid(w_bev + self.cfg.gate_init), torch.sigmoid(w_vq + self.cfg.gate_init)
-
-    def _trust_logits(self, bev: Tensor, vq: Tensor, trust: Tensor) -> tuple[Tensor, Tensor]:
-        """``gate_quality[label] . q`` at the BEV and at the VQ label, (N, X, Y, Z) each;
-        ``trust`` is (N, Q, X, Y), the same for every height of a column."""
-        assert self.gate_quality is not None
-        q = trust.permute(0, 2, 3, 1)[:, :, :, None, :]  # (N, X, Y, 1, Q)
-        at_bev = (F.embedding(bev, self.gate_quality[0]) * q).sum(-1)
-        at_vq = (F.embedding(vq, self.gate_quality[1]) * q).sum(-1)
-        return at_bev, at_vq
+        trust: Tensor | None = None,
+    ) -> Tensor:
+        """The gate ``w`` (N, X, Y, Z, 2) at the BEV label and at the VQ label of every voxel
+        of labels ``bev``, ``vq`` (N, X, Y, Z) at future frame ``horizon`` (N,), from VQ-Mamba's
+        probability of either label and the trust maps (N, Q, X, Y) when the fusion reads
+        them."""
+        c, z = NUM_LABELS, bev.shape[-1]
+        frames = int(horizon.max()) + 1
+        slot = horizon[:, None, None, None] * z + torch.arange(z, device=bev.device)
+        index = (slot * c + bev) * c + vq  # (N, X, Y, Z)
+        rows = _lookup(self._gate_table(frames, z), index)
+        rows = rows.unflatten(-1, (2, -1))  # (N, X, Y, Z, 2, G)
+        features = self._gate_features(p_vq, p_bev, trust)[..., None, :]  # (N, X, Y, Z, 1, G)
+        return torch.sigmoid((rows * features).sum(-1) + self.cfg.gate_init)
 
     def class_weights(self, vq: Tensor) -> Tensor:
         """Weights alpha (N, C) of Eq. 9 from the VQ-Mamba labels (N, X, Y, Z)."""
@@ -364,25 +380,26 @@ class QualityFusion(nn.Module):
         # view, as the tokenizer's decoder gives it).
         probs = vq_probs.movedim(2, -1).reshape(n, x, y, z, c).float()
         bev = bev_labels.reshape(n, x, y, z).long()
-        vq = probs.argmax(dim=-1)  # (N, X, Y, Z)
+        p_vq, vq = probs.max(dim=-1)  # VQ-Mamba's label and its probability, (N, X, Y, Z)
+        p_bev = probs.gather(-1, bev[..., None])[..., 0]
         horizon = torch.arange(f, device=probs.device).repeat(b)  # (N,)
+        labels = torch.stack([bev, vq], dim=-1)  # (N, X, Y, Z, 2): the two labels
 
         # F_p^T = alpha * ((1 - w) onehot(bev) + w onehot(vq)) (Eq. 8, 10), kept as its values
         # at the two labels; where they agree the two values add up at the same class.
-        rows = self._voxel_rows(bev, vq, horizon)  # (N, X, Y, Z, 6 + 3 D)
-        p_vq = probs.gather(-1, vq[..., None])[..., 0]
-        p_bev = probs.gather(-1, bev[..., None])[..., 0]
         trust = None if quality is None else quality.reshape(n, -1, x, y).float()  # (N, Q, X, Y)
-        extra = None if trust is None else self._trust_logits(bev, vq, trust)
-        w_bev, w_vq = self._gate(rows, p_vq, p_bev, extra)
+        w = self.gates(bev, vq, horizon, p_vq, p_bev, trust)  # (N, X, Y, Z, 2)
         alpha = self.class_weights(vq)  # (N, C)
-        fused_bev = alpha.gather(1, bev.reshape(n, -1)).view_as(bev) * (1 - w_bev)
-        fused_vq = alpha.gather(1, vq.reshape(n, -1)).view_as(vq) * w_vq
+        alpha_at = alpha.gather(1, labels.reshape(n, -1)).view_as(w)
+        fused_bev, fused_vq = (alpha_at * torch.stack([1 - w[..., 0], w[..., 1]], -1)).unbind(-1)
 
-        pair_embed, embed_at_bev, embed_at_vq = self._split_rows(rows)[6:]
-        voxel = self.embed_probs(probs).add_(pair_embed)  # + embed_bev(bev) + embed_vq(vq)
-        voxel = voxel.addcmul_(embed_at_bev, fused_bev[..., None])
-        voxel = voxel.addcmul_(embed_at_vq, fused_vq[..., None])  # (N, X, Y, Z, D)
+        # embed_probs(probs) + embed_bev(bev) + embed_vq(vq) + F_p^T @ embed_fused
+        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+        voxel = self.embed_probs(probs) + _lookup(pair_table.flatten(0, 1), bev * c + vq)
+        voxel = voxel.addcmul_(_lookup(self.embed_fused, bev), fused_bev[..., None])
+        voxel = voxel.addcmul_(
+            _lookup(self.embed_fused, vq), fused_vq[..., None]
+        )  # (N, X, Y, Z, D)
         folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)  # (N, Z * D, X, Y)
         if trust is not None:
             folded = torch.cat([folded, trust], dim=1)  # (N, Z * D + Q, X, Y)
@@ -393,8 +410,8 @@ class QualityFusion(nn.Module):
             features.permute(0, 2, 3, 1), self.head.weight.flatten(1), self.head.bias
         )  # (N, X, Y, Z * C)
         logits = head.float().reshape(n, x, y, z, c)  # float32 under autocast too
-        logits = logits.scatter_add(-1, bev[..., None], (self.skip_scale * fused_bev)[..., None])
-        logits = logits.scatter_add_(-1, vq[..., None], (self.skip_scale * fused_vq)[..., None])
+        fused = torch.stack([fused_bev, fused_vq], dim=-1)  # F_p^T at the two labels
+        logits = logits.scatter_add(-1, labels, self.skip_scale * fused)
         if trust is not None and self.cfg.trust_floor > 0 and not self.training:
             logits = self._keep_bev_where_untrusted(logits, bev, trust, band_fill, f)
 
@@ -480,6 +497,11 @@ def fusion_loss(
     if labels.numel() == 0:
         zero = logits.sum() * 0.0
         return {"loss": zero, "ce": zero.detach(), "lovasz": zero.detach()}
-    ce = F.cross_entropy(rows, labels)
-    lovasz = lovasz_softmax(rows, labels, max_voxels=cfg.lovasz_voxels, from_logits=True)
+    pick = None
+    if cfg.lovasz_voxels is not None and labels.numel() > cfg.lovasz_voxels:
+        pick = torch.randperm(labels.numel(), device=labels.device)[: cfg.lovasz_voxels]
+    ce, sample = cross_entropy(rows, labels, pick=pick)
+    if sample is not None:
+        rows, labels = sample, labels[pick]
+    lovasz = lovasz_softmax_flat(rows.float().softmax(1), labels)
     return {"loss": ce + cfg.lovasz_weight * lovasz, "ce": ce.detach(), "lovasz": lovasz.detach()}

@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsfnet.errors import InputError
@@ -32,7 +31,7 @@ from fsfnet.labels import (
     OCC3D_OCCUPIED_FRACTION,
     OCC3D_OCCUPIED_PERCENT,
 )
-from fsfnet.losses import lovasz_softmax_flat
+from fsfnet.losses import cross_entropy, lovasz_softmax_flat
 from fsfnet.models.mamba import ResidualMamba
 from fsfnet.models.quantizer import VectorQuantizer
 
@@ -182,10 +181,12 @@ class Tokenizer(nn.Module):
         quantized, _, vq = self.quantizer(latents)
         logits = self._decode_latents(quantized, frames.shape[2:])  # (b, t, x, y, z, k)
         rows, labels = logits.reshape(-1, NUM_LABELS), frames.reshape(-1)
-        ce = F.cross_entropy(rows, labels, weight=self._class_weights(labels))
+        pick = None
         if self.cfg.lovasz_voxels is not None and labels.numel() > self.cfg.lovasz_voxels:
             pick = torch.randint(labels.numel(), (self.cfg.lovasz_voxels,), device=labels.device)
-            rows, labels = rows[pick], labels[pick]
+        ce, sample = cross_entropy(rows, labels, weight=self._class_weights(labels), pick=pick)
+        if sample is not None:
+            rows, labels = sample, labels[pick]
         lovasz = lovasz_softmax_flat(rows.float().softmax(1), labels)
         cfg = self.cfg
         loss = cfg.ce_weight * ce + cfg.lovasz_weight * lovasz + cfg.vq_weight * vq["vq"]

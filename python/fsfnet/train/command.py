@@ -65,6 +65,7 @@ def load_config(preset: str, config_file: Path | None, overrides: list[str]) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Train; print where the checkpoints and the metrics log are. Returns the exit status."""
+    from fsfnet.allocator import keep_freed_memory
     from fsfnet.config import STAGES
     from fsfnet.errors import InputError
     from fsfnet.train.distributed import init_distributed
@@ -78,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    keep_freed_memory()
     saved = args.out / "config.json"
     # a resumed run continues with its own config, not the preset's defaults
     keep_saved = args.resume and args.config is None and saved.is_file()

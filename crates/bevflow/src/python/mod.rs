@@ -20,6 +20,7 @@ use crate::ransac::{find_homography as ransac_core, points, RansacParams};
 use crate::threads::check_threads;
 use crate::Grid;
 
+mod losses;
 mod scan;
 
 pyo3::import_exception!(fsfnet.errors, InputError);
@@ -396,6 +397,7 @@ fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_homography, m)?)?;
     m.add_function(wrap_pyfunction!(forecast, m)?)?;
+    m.add_function(wrap_pyfunction!(losses::softmax_cross_entropy, m)?)?;
     m.add_function(wrap_pyfunction!(scan::selective_scan_forward, m)?)?;
     m.add_function(wrap_pyfunction!(scan::selective_scan_backward, m)?)?;
     Ok(())
