@@ -169,6 +169,43 @@ def test_every_gradient_matches_the_fusion_written_out_plainly() -> None:
         torch.testing.assert_close(fast[name], grad, rtol=1e-4, atol=1e-6, msg=name)
 
 
+def test_the_engines_coarse_fusion_equals_torchs() -> None:
+    # The CPU path (the engine, forward and backward) against the torch path CUDA runs.
+    torch.manual_seed(4)
+    cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True)
+    fusion = QualityFusion(cfg, heights=16)
+    with torch.no_grad():
+        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
+            param.normal_()
+        assert fusion.gate_quality is not None
+        fusion.gate_quality.normal_()
+        fusion.gate_horizon.normal_()
+    bev, probs, _ = _inputs(b=2, f=3, x=8, y=6, seed=5)
+    n = 6
+    probs = probs.movedim(2, -1).reshape(n, 8, 6, 16, C)
+    bev = bev.reshape(n, 8, 6, 16)
+    vq = probs.argmax(-1)
+    horizon = torch.arange(3).repeat(2)
+    trust = torch.rand(n, 2, 8, 6, generator=torch.Generator().manual_seed(6))
+    alpha = (torch.rand(n, C) + 0.5).requires_grad_()
+    weights = torch.randn(2, *probs.shape[:-1], 1, generator=torch.Generator().manual_seed(7))
+    results = []
+    for coarse in (fusion._coarse_engine, fusion._coarse_torch):
+        fusion.zero_grad()
+        alpha.grad = None
+        fused, part = coarse(probs, bev, vq, horizon, trust, alpha)
+        ((fused * weights[0]).sum() + (part * weights[1]).sum()).backward()
+        grads = {n: p.grad.clone() for n, p in fusion.named_parameters() if p.grad is not None}
+        assert alpha.grad is not None
+        results.append((fused.detach(), part.detach(), alpha.grad.clone(), grads))
+    engine, torch_path = results
+    for a, b in zip(engine[:3], torch_path[:3], strict=True):
+        torch.testing.assert_close(a, b)
+    assert engine[3].keys() == torch_path[3].keys() and len(engine[3]) == 8
+    for name, grad in torch_path[3].items():
+        torch.testing.assert_close(engine[3][name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_gate_is_in_unit_interval_and_selects_by_label_pair() -> None:
     fusion = QualityFusion(PAPER_INPUTS, heights=16)
     with torch.no_grad():

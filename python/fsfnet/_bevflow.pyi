@@ -13,14 +13,18 @@ from numpy.typing import NDArray
 __all__ = [
     "FREE",
     "SIMD",
+    "argmax_rows",
     "estimate_homography",
     "find_homography",
     "flow",
     "forecast",
+    "fusion_backward_voxels",
+    "fusion_forward_voxels",
     "height_map",
     "selective_scan_backward",
     "selective_scan_forward",
     "softmax_cross_entropy",
+    "softmax_rows",
     "warp",
 ]
 
@@ -132,3 +136,54 @@ def softmax_cross_entropy(
     ``loss`` is the weighted mean over the rows (``torch.nn.functional.cross_entropy``), and
     ``grad`` ``(M, C)`` its gradient in the scores.
     """
+
+def softmax_rows(scores: NDArray[np.float32], threads: int | None = None) -> NDArray[np.float32]:
+    """The softmax over the last axis of ``scores`` ``(..., C)``."""
+
+def argmax_rows(scores: NDArray[np.float32], threads: int | None = None) -> NDArray[np.int64]:
+    """``(...)``: the index of the largest score over the last axis of ``scores`` ``(..., C)``
+    (the first of equal ones; a NaN counts as the largest, as in torch)."""
+
+def fusion_forward_voxels(
+    probs: NDArray[np.float32],
+    bev: NDArray[np.int64],
+    vq: NDArray[np.int64],
+    horizon: NDArray[np.int64],
+    trust: NDArray[np.float32],
+    gate_table: NDArray[np.float32],
+    alpha: NDArray[np.float32],
+    pair: NDArray[np.float32],
+    embed: NDArray[np.float32],
+    gate_init: float,
+    threads: int | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Quality Fusion's coarse fusion of every voxel: ``(fused, embedding, gates)``.
+
+    ``probs``: ``(N, P, Z, C)`` VQ-Mamba's class probabilities of N maps of P columns;
+    ``bev``, ``vq``: ``(N, P, Z)`` the two labels; ``horizon``: ``(N,)`` each map's future
+    frame; ``trust``: ``(N, P, Q)`` trust maps per column (Q may be 0); ``gate_table``:
+    ``(F, Z, C, C, 2, 3 + Q)`` the weights of the gate features ``[1, p(vq), p(bev), q]`` of
+    either gate by (frame, height, BEV label, VQ label); ``alpha``: ``(N, C)`` class weights;
+    ``pair``: ``(C, C, D)`` embeddings by label pair; ``embed``: ``(C, D)``. ``fused`` and
+    ``gates`` are ``(N, P, Z, 2)`` (at the BEV label, at the VQ label), ``embedding``
+    ``(N, P, Z, D)`` = ``pair[b, v] + embed[b] fused_b + embed[v] fused_v``.
+    """
+
+def fusion_backward_voxels(
+    probs: NDArray[np.float32],
+    bev: NDArray[np.int64],
+    vq: NDArray[np.int64],
+    horizon: NDArray[np.int64],
+    trust: NDArray[np.float32],
+    gate_table: NDArray[np.float32],
+    alpha: NDArray[np.float32],
+    pair: NDArray[np.float32],
+    embed: NDArray[np.float32],
+    gate_init: float,
+    gates: NDArray[np.float32],
+    grad_fused: NDArray[np.float32],
+    grad_embedding: NDArray[np.float32],
+    threads: int | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Gradients ``(gate_table, alpha, pair, embed)`` of :func:`fusion_forward_voxels`, given
+    those of ``fused`` and ``embedding`` and the ``gates`` it returned."""

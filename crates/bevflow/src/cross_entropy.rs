@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 
 use crate::error::{filled_vec, InputError, Result};
+use crate::rows::{row_max, row_sum};
 use crate::simd::vectorized;
 use crate::vmath;
 
@@ -137,7 +138,7 @@ fn rows_block(
         .chunks_exact_mut(classes)
         .zip(scores.chunks_exact(classes));
     for ((o, x), m) in rows.zip(maxima.iter_mut()) {
-        *m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        *m = row_max(x);
         for (o, &v) in o.iter_mut().zip(x) {
             *o = v - *m;
         }
@@ -146,7 +147,7 @@ fn rows_block(
         *v = vmath::exp(*v);
     }
     for (o, s) in out.chunks_exact(classes).zip(sums.iter_mut()) {
-        *s = o.iter().sum();
+        *s = row_sum(o);
     }
     let mut loss = 0.0_f64;
     let rows = out

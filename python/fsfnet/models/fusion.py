@@ -44,9 +44,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fsfnet import _bevflow
 from fsfnet.errors import InputError
 from fsfnet.labels import NUM_LABELS
 from fsfnet.losses import cross_entropy, lovasz_softmax_flat
+from fsfnet.models.row_ops import argmax_last
 
 
 @dataclass
@@ -212,6 +214,66 @@ def _lookup(table: Tensor, index: Tensor) -> Tensor:
     return F.embedding(index, table)
 
 
+class _EngineCoarseFusion(torch.autograd.Function):
+    """``QualityFusion._coarse_torch`` by the engine: the constant inputs (probabilities,
+    labels, horizons, trust columns, gate_init) first, then the four tables it is
+    differentiable in (gate table, class weights, pair embeddings, embed_fused)."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        probs: Tensor,
+        bev: Tensor,
+        vq: Tensor,
+        horizon: Tensor,
+        trust: Tensor,
+        gate_init: float,
+        gate_table: Tensor,
+        alpha: Tensor,
+        pair: Tensor,
+        embed: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        tensors = (probs, bev, vq, horizon, trust, gate_table, alpha, pair, embed)
+        ctx.inputs = p, b, v, h, q, g, a, pr, e = tuple(_engine_array(t) for t in tensors)
+        ctx.gate_init = float(gate_init)
+        fused, part, ctx.gates = _bevflow.fusion_forward_voxels(
+            p, b, v, h, q, g, a, pr, e, gate_init=ctx.gate_init, threads=torch.get_num_threads()
+        )
+        return torch.from_numpy(fused), torch.from_numpy(part)
+
+    @staticmethod
+    def backward(ctx: Any, grad_fused: Tensor, grad_part: Tensor) -> tuple[Tensor | None, ...]:
+        p, b, v, h, q, g, a, pr, e = ctx.inputs
+        grads = _bevflow.fusion_backward_voxels(
+            p,
+            b,
+            v,
+            h,
+            q,
+            g,
+            a,
+            pr,
+            e,
+            gate_init=ctx.gate_init,
+            gates=ctx.gates,
+            grad_fused=_engine_array(grad_fused),
+            grad_embedding=_engine_array(grad_part),
+            threads=torch.get_num_threads(),
+        )
+        return (None,) * 6 + tuple(torch.from_numpy(g) for g in grads)
+
+
+def _engine_array(t: Tensor) -> Any:
+    """A CPU tensor as the engine reads it: C-ordered float32 or int64 numpy (torch makes the
+    copy where one is needed, some times faster than the engine's element-wise one)."""
+    t = t.detach().contiguous()
+    if t.dtype.is_floating_point:
+        t = t.float()
+    elif t.dtype != torch.int64:
+        t = t.long()
+    return t.numpy()
+
+
 def _groups(channels: int) -> int:
     for groups in (8, 4, 2):
         if channels % groups == 0:
@@ -345,6 +407,65 @@ class QualityFusion(nn.Module):
         features = self._gate_features(p_vq, p_bev, trust)[..., None, :]  # (N, X, Y, Z, 1, G)
         return torch.sigmoid((rows * features).sum(-1) + self.cfg.gate_init)
 
+    def _coarse_torch(
+        self,
+        probs: Tensor,
+        bev: Tensor,
+        vq: Tensor,
+        horizon: Tensor,
+        trust: Tensor | None,
+        alpha: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """The coarse fusion of every voxel (N, X, Y, Z) in torch: ``F_p^T`` at the BEV and
+        the VQ label (Eq. 8, 10), ``(N, X, Y, Z, 2)``, and the voxel embedding but for its
+        ``embed_probs`` term, ``embed_bev(b) + embed_vq(v) + F_p^T @ embed_fused`` (N, X, Y,
+        Z, D). ``alpha`` (N, C) are the class weights."""
+        c = NUM_LABELS
+        labels = torch.stack([bev, vq], dim=-1)
+        p_bev, p_vq = probs.gather(-1, labels).unbind(-1)  # at (bev, vq)
+        w = self.gates(bev, vq, horizon, p_vq, p_bev, trust)  # (N, X, Y, Z, 2)
+        alpha_at = alpha.gather(1, labels.reshape(alpha.shape[0], -1)).view_as(w)
+        fused = alpha_at * torch.stack([1 - w[..., 0], w[..., 1]], -1)  # (N, X, Y, Z, 2)
+        fused_bev, fused_vq = fused.unbind(-1)
+        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+        part = _lookup(pair_table.flatten(0, 1), bev * c + vq)
+        part = part.addcmul_(_lookup(self.embed_fused, bev), fused_bev[..., None])
+        return fused, part.addcmul_(_lookup(self.embed_fused, vq), fused_vq[..., None])
+
+    def _coarse_engine(
+        self,
+        probs: Tensor,
+        bev: Tensor,
+        vq: Tensor,
+        horizon: Tensor,
+        trust: Tensor | None,
+        alpha: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`_coarse_torch` in one pass of the engine per voxel, forward and backward
+        (``_bevflow.fusion_forward_voxels``): on a CPU the two dozen torch operations over
+        half a million voxels it replaces cost most of the fusion's time."""
+        n, x, y, z, c = probs.shape
+        frames = int(horizon.max()) + 1
+        gate_table = self._gate_table(frames, z).reshape(frames, z, c, c, 2, -1)
+        if trust is None:
+            columns = probs.new_zeros(n, x * y, 0)
+        else:
+            columns = trust.permute(0, 2, 3, 1).reshape(n, x * y, -1)  # (N, X * Y, Q)
+        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+        fused, part = _EngineCoarseFusion.apply(
+            probs.reshape(n, x * y, z, c),
+            bev.reshape(n, x * y, z),
+            vq.reshape(n, x * y, z),
+            horizon,
+            columns,
+            self.cfg.gate_init,
+            gate_table,
+            alpha,
+            pair_table,
+            self.embed_fused,
+        )
+        return fused.view(n, x, y, z, 2), part.view(n, x, y, z, -1)
+
     def class_weights(self, vq: Tensor) -> Tensor:
         """Weights alpha (N, C) of Eq. 9 from the VQ-Mamba labels (N, X, Y, Z)."""
         return torch.exp(self.rank_log_weight)[class_weight_ranks(vq)]
@@ -380,38 +501,31 @@ class QualityFusion(nn.Module):
         # view, as the tokenizer's decoder gives it).
         probs = vq_probs.movedim(2, -1).reshape(n, x, y, z, c).float()
         bev = bev_labels.reshape(n, x, y, z).long()
-        p_vq, vq = probs.max(dim=-1)  # VQ-Mamba's label and its probability, (N, X, Y, Z)
-        p_bev = probs.gather(-1, bev[..., None])[..., 0]
+        vq = argmax_last(probs)  # VQ-Mamba's label, (N, X, Y, Z)
         horizon = torch.arange(f, device=probs.device).repeat(b)  # (N,)
         labels = torch.stack([bev, vq], dim=-1)  # (N, X, Y, Z, 2): the two labels
-
-        # F_p^T = alpha * ((1 - w) onehot(bev) + w onehot(vq)) (Eq. 8, 10), kept as its values
-        # at the two labels; where they agree the two values add up at the same class.
         trust = None if quality is None else quality.reshape(n, -1, x, y).float()  # (N, Q, X, Y)
-        w = self.gates(bev, vq, horizon, p_vq, p_bev, trust)  # (N, X, Y, Z, 2)
         alpha = self.class_weights(vq)  # (N, C)
-        alpha_at = alpha.gather(1, labels.reshape(n, -1)).view_as(w)
-        fused_bev, fused_vq = (alpha_at * torch.stack([1 - w[..., 0], w[..., 1]], -1)).unbind(-1)
-
-        # embed_probs(probs) + embed_bev(bev) + embed_vq(vq) + F_p^T @ embed_fused
-        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
-        voxel = self.embed_probs(probs) + _lookup(pair_table.flatten(0, 1), bev * c + vq)
-        voxel = voxel.addcmul_(_lookup(self.embed_fused, bev), fused_bev[..., None])
-        voxel = voxel.addcmul_(
-            _lookup(self.embed_fused, vq), fused_vq[..., None]
-        )  # (N, X, Y, Z, D)
+        coarse = self._coarse_engine if probs.device.type == "cpu" else self._coarse_torch
+        fused, pair_part = coarse(probs, bev, vq, horizon, trust, alpha)
+        voxel = self.embed_probs(probs) + pair_part  # (N, X, Y, Z, D)
         folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)  # (N, Z * D, X, Y)
         if trust is not None:
             folded = torch.cat([folded, trust], dim=1)  # (N, Z * D + Q, X, Y)
         features = self.unet(folded, self.horizon_embed(horizon))  # (N, D0, X, Y)
         # The 1x1 head as a matmul on channels-last features: its (Z * C) outputs land as
         # contiguous (Z, C) rows per column, i.e. channels-last logits without a transpose.
-        head = F.linear(
-            features.permute(0, 2, 3, 1), self.head.weight.flatten(1), self.head.bias
-        )  # (N, X, Y, Z * C)
-        logits = head.float().reshape(n, x, y, z, c)  # float32 under autocast too
-        fused = torch.stack([fused_bev, fused_vq], dim=-1)  # F_p^T at the two labels
-        logits = logits.scatter_add(-1, labels, self.skip_scale * fused)
+        columns = features.permute(0, 2, 3, 1).reshape(n * x * y, -1)  # (N X Y, D0)
+        bias = cast(Tensor, self.head.bias)  # a Conv2d with a bias (__init__)
+        head = torch.addmm(bias, columns, self.head.weight.flatten(1).t()).float()
+        # + skip_scale F_p^T at the two labels of every voxel, in place: the head's matmul
+        # keeps no output for its backward, and the scatter goes into the (N X Y, Z * C)
+        # tensor itself (into a view of it, autograd would copy the whole tensor back)
+        slots = labels + c * torch.arange(z, device=labels.device)[:, None]  # (N, X, Y, Z, 2)
+        head.scatter_add_(
+            1, slots.reshape(n * x * y, -1), (self.skip_scale * fused).reshape(n * x * y, -1)
+        )
+        logits = head.view(n, x, y, z, c)  # float32 under autocast too
         if trust is not None and self.cfg.trust_floor > 0 and not self.training:
             logits = self._keep_bev_where_untrusted(logits, bev, trust, band_fill, f)
 

@@ -23,7 +23,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fsfnet.errors import InputError
+from fsfnet.losses import cross_entropy
 from fsfnet.models.mamba import SCAN_ORDERS, Mamba2D, ResidualMamba
+from fsfnet.models.row_ops import softmax_last
 from fsfnet.models.tokenizer import Tokenizer, TokenizerConfig
 
 DECODES = ("argmax", "expected")
@@ -385,7 +387,7 @@ class VQMamba(nn.Module):
         """Code vectors ``(b, F, h, w, c)`` -> decoded class probabilities (float32)
         ``(b, F, 18, x, y, z)``, a view of channels-last memory (the fusion reads them so)."""
         logits = self.tokenizer.decode_latents(latents).float().movedim(2, -1)
-        return torch.softmax(logits, dim=-1).movedim(-1, 2)  # softmax over contiguous rows
+        return softmax_last(logits).movedim(-1, 2)  # softmax over contiguous rows
 
 
 def expected_embedding(tokenizer: Tokenizer, logits: Tensor) -> Tensor:
@@ -411,4 +413,4 @@ def decoded_loss(tokenizer: Tokenizer, logits: Tensor, future: Tensor, crop: int
     rows = slice(top * factor, (top + crop_h) * factor)
     cols = slice(left * factor, (left + crop_w) * factor)
     labels = future[:, :, rows, cols].reshape(-1)
-    return F.cross_entropy(decoded.reshape(-1, decoded.shape[-1]).float(), labels)
+    return cross_entropy(decoded.reshape(-1, decoded.shape[-1]).float(), labels)[0]

@@ -20,7 +20,9 @@ use crate::ransac::{find_homography as ransac_core, points, RansacParams};
 use crate::threads::check_threads;
 use crate::Grid;
 
+mod fusion;
 mod losses;
+mod rows;
 mod scan;
 
 pyo3::import_exception!(fsfnet.errors, InputError);
@@ -397,7 +399,11 @@ fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(estimate_homography, m)?)?;
     m.add_function(wrap_pyfunction!(forecast, m)?)?;
+    m.add_function(wrap_pyfunction!(fusion::fusion_forward_voxels, m)?)?;
+    m.add_function(wrap_pyfunction!(fusion::fusion_backward_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(losses::softmax_cross_entropy, m)?)?;
+    m.add_function(wrap_pyfunction!(rows::softmax_rows, m)?)?;
+    m.add_function(wrap_pyfunction!(rows::argmax_rows, m)?)?;
     m.add_function(wrap_pyfunction!(scan::selective_scan_forward, m)?)?;
     m.add_function(wrap_pyfunction!(scan::selective_scan_backward, m)?)?;
     Ok(())

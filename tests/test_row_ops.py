@@ -1,0 +1,31 @@
+"""Softmax and arg-max over the class axis: the engine's against torch's."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fsfnet import _bevflow
+from fsfnet.errors import InputError
+from fsfnet.models.row_ops import argmax_last, softmax_last
+
+
+def test_engine_softmax_and_argmax_equal_torch() -> None:
+    gen = torch.Generator().manual_seed(0)
+    scores = torch.randn(3, 5, 7, 18, generator=gen) * 8
+    scores[0, 0, 0, 4:6] = 100.0  # a tie: the first of equal maxima
+    probs = softmax_last(scores)
+    torch.testing.assert_close(probs, torch.softmax(scores, dim=-1))
+    labels = argmax_last(scores)
+    assert labels.dtype == torch.int64 and labels.shape == (3, 5, 7)
+    assert torch.equal(labels, scores.argmax(dim=-1)) and int(labels[0, 0, 0]) == 4
+    view = scores.permute(1, 0, 2, 3)  # not contiguous: copied first
+    torch.testing.assert_close(softmax_last(view), torch.softmax(view, dim=-1))
+
+
+def test_scores_that_need_a_gradient_take_torchs_path() -> None:
+    scores = torch.randn(4, 18, requires_grad=True)
+    softmax_last(scores)[:, 0].sum().backward()
+    assert scores.grad is not None
+    with pytest.raises(InputError, match="scores: expected a float32 array"):
+        _bevflow.softmax_rows(scores.detach().double().numpy())
