@@ -547,20 +547,38 @@ def test_the_planning_head_keeps_its_best_validated_weights(trained: Path, datas
     assert again["planning_l2"] == first["planning_l2"] / 2
     for name, value in model.planning.state_dict().items():
         assert torch.equal(value, kept[name]), name
-    # a head better by less than the margin does not replace the kept one; one clearly better does
-    from fsfnet.train.stages import PLANNING_KEEP_MARGIN
+    # a head better by less than the margin does not replace the kept one; one clearly better
+    # does, if it also beats its extrapolation window by window, not on average alone
+    from fsfnet.train.stages import PLANNING_KEEP_MARGIN, PLANNING_SIGNIFICANCE, _gain_t
 
-    assert 0 < PLANNING_KEEP_MARGIN < 0.1
-    slightly = 0.5 * (1 - PLANNING_KEEP_MARGIN / 2)
+    assert 0 < PLANNING_KEEP_MARGIN < 0.1 and PLANNING_SIGNIFICANCE >= 2
+    start = np.full(10, 0.6)  # the extrapolation's L2 in ten windows
     stage.resumed({"planning_l2": 0.5})
     stage_state = {k: v.clone() for k, v in model.planning.state_dict().items()}
     with torch.no_grad():
         for p in model.planning.parameters():
             p.add_(1.0)
-    assert stage._keep_best_planning(slightly) == 0.5
+    slightly = np.full(10, 0.5 * (1 - PLANNING_KEEP_MARGIN / 2))
+    assert stage._keep_best_planning(slightly, start) == 0.5
     assert all(torch.equal(v, stage_state[k]) for k, v in model.planning.state_dict().items())
-    clearly = 0.5 * (1 - 2 * PLANNING_KEEP_MARGIN)
-    assert stage._keep_best_planning(clearly) == clearly
+    # 10 % lower than the kept head and better than the extrapolation on average, but from
+    # two windows 1.55 m better while the other eight are 0.05 m worse: t = 1.3
+    hard = np.array([2.0, 2.0] + [0.4] * 8)  # the extrapolation fails in two windows
+    lucky = np.full(10, 0.45)
+    assert lucky.mean() < 0.5 * (1 - PLANNING_KEEP_MARGIN) < hard.mean()
+    assert 0 < _gain_t(hard - lucky) < PLANNING_SIGNIFICANCE
+    assert stage._keep_best_planning(lucky, hard) == 0.5
+    assert all(torch.equal(v, stage_state[k]) for k, v in model.planning.state_dict().items())
+    with torch.no_grad():
+        for p in model.planning.parameters():
+            p.add_(1.0)
+    trained_now = {k: v.clone() for k, v in model.planning.state_dict().items()}
+    clearly = np.linspace(0.40, 0.44, 10)  # better in every window
+    assert _gain_t(start - clearly) > PLANNING_SIGNIFICANCE
+    assert stage._keep_best_planning(clearly, start) == pytest.approx(0.42)
+    assert all(torch.equal(v, trained_now[k]) for k, v in model.planning.state_dict().items())
+    assert stage._keep_best_planning(slightly, start) == pytest.approx(0.42)  # kept: these
+    assert _gain_t(np.array([0.3])) == 0.0  # one window tells nothing
 
 
 def test_a_past_pose_model_trains_on_the_poses_and_keeps_its_stages_on_them(

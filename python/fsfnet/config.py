@@ -127,8 +127,9 @@ class TrainConfig:
     # so the trajectory cannot trade occupancy quality for itself (the head still reads them).
     planning_detach: bool = True
     # Beyond the paper: the planning head keeps its weights of the lowest validation L2 so far
-    # (after a validation that did not score 2 % lower it goes back to them), so it never
-    # holds weights worse on validation than where it started (constant acceleration):
+    # (after a validation that did not score 2 % lower, or did not beat the extrapolation it
+    # corrects by two standard errors of the per-window gain, it goes back to them), so it
+    # never holds weights worse on validation than where it started (constant acceleration):
     # best.pt has its best up to the fusion's best step, last.pt its best of the run.
     # False: the weights it trained.
     planning_keep_best: bool = True

@@ -195,14 +195,17 @@ def _config(args: argparse.Namespace) -> FSFNetConfig:
     tiny = FSFNetConfig.preset("tiny")
     train = tiny.train
     # the budget decides when each stage stops; the epochs only bound it from above
-    # validation while training is a progress check and picks the kept checkpoint (every 20
-    # steps: the time-limited fusion is shorter than an epoch); the evaluation comes after
+    # validation while training is a progress check and picks the kept checkpoints (every 20
+    # steps: the time-limited fusion is shorter than an epoch), on the whole validation
+    # scene: on three batches (six windows) a planning head 12.6 % better than constant
+    # acceleration was worse on the rest of the scene and on the test scenes; the evaluation
+    # comes after
     train = dataclasses.replace(
         train,
         tokenizer=dataclasses.replace(train.tokenizer, epochs=1000),
         predictor=dataclasses.replace(train.predictor, epochs=1000),
         fusion=dataclasses.replace(train.fusion, epochs=1000, val_steps=20),
-        val_batches=3,
+        val_batches=0,
         seed=args.seed,
     )
     data = dataclasses.replace(tiny.data, grid=tuple(args.grid))  # the preset's other fields

@@ -182,7 +182,7 @@ class PlanningHead(nn.Module):
         memory = torch.cat([scene, history], dim=1)
         for layer in self.layers:
             queries = layer(queries, memory)
-        base = EXTRAPOLATIONS[self.cfg.extrapolation](history_traj, f)
+        base = self.extrapolation(history_traj, f)
         correction = self.out(self.norm(queries)) * scale  # (B, F, 2)
         if self.cfg.correction_speed > 0 and h >= 2:
             speed = (history_traj[:, -1] - history_traj[:, -2]).norm(dim=-1)  # (B,)
@@ -195,6 +195,11 @@ class PlanningHead(nn.Module):
             return traj, {}
         squared = ((traj - target_traj.to(traj.dtype)) ** 2).sum(dim=-1)  # (B, F)
         return traj, {"loss": squared.mean(), "l2": squared.detach().sqrt().mean()}
+
+    def extrapolation(self, history_traj: Tensor, steps: int) -> Tensor:
+        """(B, steps, 2): the extrapolation of ``history_traj`` (B, H, 2) the head corrects
+        (``cfg.extrapolation``), the untrained head's output."""
+        return EXTRAPOLATIONS[self.cfg.extrapolation](history_traj.float(), steps)
 
     def _check(self, features: Tensor, history: Tensor, target: Tensor | None) -> None:
         cfg = self.cfg

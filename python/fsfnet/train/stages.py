@@ -41,6 +41,12 @@ M = TypeVar("M", bound=nn.Module)
 # validation of a few windows cannot tell 0.2 % from noise (measured: a head kept for 0.2 %
 # was 0.1 m worse than its constant-acceleration start on the test scenes).
 PLANNING_KEEP_MARGIN = 0.02
+# ... and only if it beats the extrapolation it corrects (its untrained self) window by
+# window: the mean gain in L2 over the validation windows at least this many standard
+# errors above zero. Measured: a head 12.6 % better than constant acceleration on the demo's
+# six validation windows was worse on the whole validation scene (0.990 against 0.968 m)
+# and on the test scenes (0.954 against 0.841 m, better in 9 of 46 windows).
+PLANNING_SIGNIFICANCE = 2.0
 T = TypeVar("T")
 
 
@@ -541,7 +547,7 @@ class FusionStage(Stage):
         fused_m: OccupancyMetrics | None = None
         bev_m = vq_m = fused_m
         losses: list[float] = []
-        l2: list[float] = []
+        l2: list[np.ndarray] = []  # per window: the head's L2, its extrapolation's
         for batch in batches:
             inputs = self._inputs(batch, low_trust=False)
             if self.fusion.cfg.trust_floor > 0:  # as FSFNet.forecast fills an untrusted band
@@ -549,7 +555,10 @@ class FusionStage(Stage):
                 inputs["band_fill"] = history[:, -1:].expand_as(inputs["bev_labels"])
             (fused, traj), loss = module(**inputs)
             losses.append(float(loss["loss"]))
-            l2.append(float((traj.float() - inputs["target_traj"]).norm(dim=-1).mean()))
+            target_traj = inputs["target_traj"]
+            start = self.model.planning.extrapolation(inputs["history_traj"], traj.shape[1])
+            pair = [(t.float() - target_traj).norm(dim=-1).mean(-1) for t in (traj, start)]
+            l2.append(torch.stack(pair, dim=-1).cpu().numpy())  # (B, 2)
             future = inputs["target"].to(torch.uint8)
             if fused_m is None:
                 fused_m, bev_m, vq_m = (OccupancyMetrics(horizons=future.shape[1]) for _ in "abc")
@@ -559,14 +568,17 @@ class FusionStage(Stage):
             vq_m.update(_argmax_labels(inputs["vq_probs"].float()), future)
         if fused_m is None or bev_m is None or vq_m is None:
             return {}
-        trained_l2 = float(np.mean(l2))
+        windows = np.concatenate(l2)  # (windows, 2)
+        trained_l2 = float(windows[:, 0].mean())
         planning_l2 = trained_l2
         if self.cfg.train.planning_keep_best:
-            planning_l2 = self._keep_best_planning(trained_l2)
+            planning_l2 = self._keep_best_planning(windows[:, 0], windows[:, 1])
         return {
             "loss": float(np.mean(losses)),
             "planning_l2": planning_l2,  # of the weights the head holds from here on
             "planning_l2_trained": trained_l2,  # of the weights it was validated with
+            "planning_l2_start": float(windows[:, 1].mean()),  # of its extrapolation
+            "planning_gain_t": _gain_t(windows[:, 1] - windows[:, 0]),
             **_scores(fused_m),
             **_scores(bev_m, "bevflow_"),
             **_scores(vq_m, "vq_"),
@@ -589,16 +601,31 @@ class FusionStage(Stage):
         """A copy of the planning head's weights."""
         return {k: v.detach().clone() for k, v in self.model.planning.state_dict().items()}
 
-    def _keep_best_planning(self, l2: float) -> float:
-        """``train.planning_keep_best``: remember the planning head's weights when ``l2``, its
-        validation L2, is the lowest so far by :data:`PLANNING_KEEP_MARGIN`, else put the
-        remembered ones back; returns the L2 of the weights the head now holds."""
-        head = self.model.planning
-        if self._best_planning is None or l2 < (1 - PLANNING_KEEP_MARGIN) * self._best_planning[0]:
+    def _keep_best_planning(self, head: np.ndarray, start: np.ndarray) -> float:
+        """``train.planning_keep_best``: remember the planning head's weights when their
+        validation L2 (``head``, per window) is the lowest so far by
+        :data:`PLANNING_KEEP_MARGIN` and beats the extrapolation (``start``, per window) by
+        :data:`PLANNING_SIGNIFICANCE` standard errors, else put the remembered ones back;
+        returns the mean L2 of the weights the head now holds."""
+        l2 = float(head.mean())
+        if self._best_planning is None:  # the first validation: the weights it starts with
             self._best_planning = (l2, self._planning_snapshot())
             return l2
-        head.load_state_dict(self._best_planning[1])
+        lower = l2 < (1 - PLANNING_KEEP_MARGIN) * self._best_planning[0]
+        if lower and _gain_t(start - head) >= PLANNING_SIGNIFICANCE:
+            self._best_planning = (l2, self._planning_snapshot())
+            return l2
+        self.model.planning.load_state_dict(self._best_planning[1])
         return self._best_planning[0]
+
+
+def _gain_t(gain: np.ndarray) -> float:
+    """The mean of per-window ``gain`` over its standard error (0 for fewer than two
+    windows; the error is at least 1e-9 m, so equal gains give a large finite value)."""
+    if gain.size < 2:
+        return 0.0
+    error = max(float(gain.std(ddof=1)) / float(np.sqrt(gain.size)), 1e-9)
+    return float(gain.mean()) / error
 
 
 def _stacked(entries: list[torch.Tensor | None], device: torch.device) -> torch.Tensor | None:
