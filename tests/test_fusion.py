@@ -188,13 +188,15 @@ def test_the_engines_coarse_fusion_equals_torchs() -> None:
     horizon = torch.arange(3).repeat(2)
     trust = torch.rand(n, 2, 8, 6, generator=torch.Generator().manual_seed(6))
     alpha = (torch.rand(n, C) + 0.5).requires_grad_()
-    weights = torch.randn(2, *probs.shape[:-1], 1, generator=torch.Generator().manual_seed(7))
+    gen = torch.Generator().manual_seed(7)  # upstream gradients, distinct per entry
+    weight_fused = torch.randn(*probs.shape[:-1], 2, generator=gen)
+    weight_part = torch.randn(*probs.shape[:-1], fusion.cfg.voxel_dim, generator=gen)
     results = []
     for coarse in (fusion._coarse_engine, fusion._coarse_torch):
         fusion.zero_grad()
         alpha.grad = None
         fused, part = coarse(probs, bev, vq, horizon, trust, alpha)
-        ((fused * weights[0]).sum() + (part * weights[1]).sum()).backward()
+        ((fused * weight_fused).sum() + (part * weight_part).sum()).backward()
         grads = {n: p.grad.clone() for n, p in fusion.named_parameters() if p.grad is not None}
         assert alpha.grad is not None
         results.append((fused.detach(), part.detach(), alpha.grad.clone(), grads))

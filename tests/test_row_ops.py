@@ -21,6 +21,10 @@ def test_engine_softmax_and_argmax_equal_torch() -> None:
     assert torch.equal(labels, scores.argmax(dim=-1)) and int(labels[0, 0, 0]) == 4
     view = scores.permute(1, 0, 2, 3)  # not contiguous: copied first
     torch.testing.assert_close(softmax_last(view), torch.softmax(view, dim=-1))
+    # the engine's own functions, which these call for float32 CPU scores
+    engine = torch.from_numpy(_bevflow.softmax_rows(scores.numpy()))
+    torch.testing.assert_close(engine, torch.softmax(scores, dim=-1))
+    assert torch.equal(torch.from_numpy(_bevflow.argmax_rows(scores.numpy())), labels)
 
 
 def test_scores_that_need_a_gradient_take_torchs_path() -> None:

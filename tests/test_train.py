@@ -579,6 +579,10 @@ def test_the_planning_head_keeps_its_best_validated_weights(trained: Path, datas
     assert all(torch.equal(v, trained_now[k]) for k, v in model.planning.state_dict().items())
     assert stage._keep_best_planning(slightly, start) == pytest.approx(0.42)  # kept: these
     assert _gain_t(np.array([0.3])) == 0.0  # one window tells nothing
+    # ten overlapping windows of one stretch that gain 0.5 m and ten of another that lose
+    # 0.1 m: significant as twenty windows, not as the two stretches they are
+    stretches = np.array([0.5] * 10 + [-0.1] * 10)
+    assert _gain_t(stretches) > PLANNING_SIGNIFICANCE > _gain_t(stretches, block=10) > 0
 
 
 def test_a_past_pose_model_trains_on_the_poses_and_keeps_its_stages_on_them(

@@ -6,7 +6,9 @@ from the kernel and unmaps it when freed, so each such tensor pays one page faul
 on first touch, every step. :func:`keep_freed_memory` serves large blocks from the heap
 instead and keeps freed memory with the process (measured on the demo's fusion step, one
 thread: 523 ms -> 445 ms; the tokenizer and predictor steps, whose tensors are small, do not
-change).
+change). ``fsfnet train`` and ``fsfnet demo`` apply it when they train on the CPU. The cost: a
+heap gives memory back from its top only, so a process that once held large tensors may keep
+more resident memory than it uses (up to the tensors' peak).
 """
 
 from __future__ import annotations

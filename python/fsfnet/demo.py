@@ -108,9 +108,10 @@ def run(args: argparse.Namespace) -> int:
     from fsfnet.allocator import keep_freed_memory
     from fsfnet.train.distributed import resolve_device
 
-    resolve_device(args.device)  # an unavailable device fails now, not after the data
+    device = resolve_device(args.device)  # an unavailable device fails now, not after the data
     torch.set_num_threads(args.threads)
-    keep_freed_memory()
+    if device.type == "cpu":
+        keep_freed_memory()
     started = time.perf_counter()
     budget = args.minutes * 60.0
     out: Path = args.out

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from fsfnet import _bevflow
 from fsfnet.errors import InputError
@@ -29,14 +30,18 @@ def cross_entropy(
     cross-entropy (``_bevflow.softmax_cross_entropy``): its one pass over the rows writes the
     loss and its gradient, and the backward scales that gradient and adds the sample's into it
     in place, where autograd would run a log-softmax backward and add a zero-filled ``(m, k)``
-    tensor for the sample (3-4 passes over the rows). Elsewhere torch's own. The fused path's
-    backward can run once (``retain_graph`` is refused).
+    tensor for the sample (3-4 passes over the rows). Elsewhere torch's own: other devices and
+    dtypes, labels other than int64, a ``weight`` that needs a gradient. The fused path takes
+    labels that are classes only (no ``ignore_index``: it raises ``InputError``), and its
+    backward runs once (``retain_graph`` is refused) and is not differentiable again.
     """
     fused = (
         rows.device.type == "cpu"
         and rows.dtype == torch.float32
         and rows.requires_grad
         and torch.is_grad_enabled()
+        and labels.dtype == torch.int64
+        and (weight is None or not weight.requires_grad)
     )
     if not fused:
         return F.cross_entropy(rows, labels, weight=weight), None if pick is None else rows[pick]
@@ -51,7 +56,7 @@ class _FusedCrossEntropy(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor | None]:
         loss, grad = _bevflow.softmax_cross_entropy(
             rows.detach().numpy(),
-            labels.detach().to(torch.int64).numpy(),
+            labels.detach().contiguous().numpy(),
             weight=None if weight is None else weight.detach().float().contiguous().numpy(),
             threads=torch.get_num_threads(),
         )
@@ -62,6 +67,7 @@ class _FusedCrossEntropy(torch.autograd.Function):
         return torch.tensor(loss, dtype=rows.dtype), sample
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad_loss: Tensor | None, grad_sample: Tensor | None) -> tuple[Any, ...]:
         grad = ctx.grad
         if grad is None:

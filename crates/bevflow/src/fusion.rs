@@ -86,8 +86,11 @@ impl FusionShape {
                 ));
             }
         }
-        if classes == 0 || embed_dim == 0 {
+        if classes == 0 {
             return Err(shape_error("probs", "(N, P, Z, C) with C >= 1", probs));
+        }
+        if embed_dim == 0 {
+            return Err(shape_error("embed", "(C, D) with D >= 1", embed));
         }
         Ok(s)
     }
@@ -145,9 +148,35 @@ struct Voxel {
 }
 
 impl FusionInputs<'_> {
-    /// Fails unless every label is a class and every horizon a frame of the table.
+    /// Fails unless every array has the length the shape gives it, every label is a class
+    /// and every horizon a frame of the table.
     fn check(&self) -> Result<()> {
-        let c = self.shape.classes;
+        let s = self.shape;
+        let product = |dims: &[usize]| dims.iter().try_fold(1_usize, |a, &b| a.checked_mul(b));
+        let (n, p, z, c) = (s.maps, s.columns, s.heights, s.classes);
+        let lengths = [
+            ("probs", self.probs.len(), product(&[n, p, z, c])),
+            ("bev", self.bev.len(), product(&[n, p, z])),
+            ("vq", self.vq.len(), product(&[n, p, z])),
+            ("horizon", self.horizon.len(), Some(n)),
+            ("trust", self.trust.len(), product(&[n, p, s.trust_maps])),
+            (
+                "gate_table",
+                self.gate_table.len(),
+                product(&[s.frames, z, c, c, 2, s.gate_width()]),
+            ),
+            ("alpha", self.alpha.len(), product(&[n, c])),
+            ("pair", self.pair.len(), product(&[c, c, s.embed])),
+            ("embed", self.embed.len(), product(&[c, s.embed])),
+        ];
+        for (name, got, want) in lengths {
+            if Some(got) != want {
+                return Err(InputError::new(
+                    name,
+                    format!("expected {want:?} values for the shape {s:?}, got {got}"),
+                ));
+            }
+        }
         for (name, labels) in [("bev", self.bev), ("vq", self.vq)] {
             if let Some((i, l)) = labels.iter().enumerate().find(|(_, &l)| !in_range(l, c)) {
                 return Err(InputError::new(
@@ -156,7 +185,7 @@ impl FusionInputs<'_> {
                 ));
             }
         }
-        let f = self.shape.frames;
+        let f = s.frames;
         if let Some(h) = self.horizon.iter().find(|&&h| !in_range(h, f)) {
             return Err(InputError::new(
                 "horizon",
@@ -212,7 +241,7 @@ type MapOutputs<'a> = (usize, ((&'a mut [f32], &'a mut [f32]), &'a mut [f32]));
 
 /// The forward of every voxel; `parallel` spreads the maps over the current rayon pool.
 pub fn fusion_forward(inputs: &FusionInputs<'_>, parallel: bool) -> Result<FusionForward> {
-    inputs.check()?;
+    inputs.check()?; // the lengths: the products below fit
     let s = inputs.shape;
     let voxels = s.maps * s.voxels_per_map();
     let d = s.embed;
@@ -222,6 +251,9 @@ pub fn fusion_forward(inputs: &FusionInputs<'_>, parallel: bool) -> Result<Fusio
         gates: filled_vec("probs", voxels.checked_mul(2), 0.0)?,
     };
     let per_map = s.voxels_per_map();
+    if per_map == 0 {
+        return Ok(out); // no voxels: empty outputs
+    }
     let map = |(n, ((fused, embedding), gates)): MapOutputs<'_>| {
         forward_map(inputs, n, fused, embedding, gates);
     };
@@ -285,7 +317,7 @@ pub fn fusion_backward(
     grad_embedding: &[f32],
     parallel: bool,
 ) -> Result<FusionGrads> {
-    inputs.check()?;
+    inputs.check()?; // the lengths: the products below fit
     let s = inputs.shape;
     let voxels = s.maps * s.voxels_per_map();
     for (name, got, per_voxel) in [
@@ -593,6 +625,21 @@ mod tests {
             err.to_string(),
             "horizon: frame 2 is not one of the gate table's 0..2"
         );
+        let mut short = small_case();
+        short.alpha.pop();
+        let err = fusion_forward(&short.inputs(), false).err().unwrap();
+        assert!(
+            err.to_string()
+                .starts_with("alpha: expected Some(8) values"),
+            "{err}"
+        );
+        let mut empty = small_case();
+        empty.shape.columns = 0;
+        (empty.probs, empty.bev, empty.vq, empty.trust) = (vec![], vec![], vec![], vec![]);
+        let out = fusion_forward(&empty.inputs(), true).unwrap();
+        assert!(out.fused.is_empty() && out.embedding.is_empty());
+        let grads = fusion_backward(&empty.inputs(), &[], &[], &[], true).unwrap();
+        assert!(grads.gate_table.iter().all(|&g| g == 0.0));
         let out = fusion_forward(&case.inputs(), false).unwrap();
         let err = fusion_backward(
             &case.inputs(),

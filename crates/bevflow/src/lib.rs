@@ -9,8 +9,9 @@
 //! naming the argument as the Python API calls it; the steps it runs take them as checked.
 //! Arrays that come with a shape (from numpy) are read by [`Grid::of_volumes`],
 //! [`HistoryShape::of`], [`EgoMotion::from_array`], [`homography::from_array`],
-//! [`ransac::points`], [`estimate::map_size`] and [`scan::ScanShape::of_inputs`], which check
-//! the shape; the Python binding (feature `python`) only borrows the arrays, calls these and
+//! [`ransac::points`], [`estimate::map_size`], [`scan::ScanShape::of_inputs`],
+//! [`fusion::FusionShape::of_arrays`] and [`cross_entropy::check_shapes`], which check the
+//! shape; the Python binding (feature `python`) only borrows the arrays, calls these and
 //! the engine without the GIL, and turns the errors into Python exceptions.
 
 pub mod components;

@@ -43,6 +43,7 @@ from typing import Any, cast
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from fsfnet import _bevflow
 from fsfnet.errors import InputError
@@ -188,32 +189,6 @@ class _ConvBlock(nn.Module):
         return self.layers(x)
 
 
-class _RowLookup(torch.autograd.Function):
-    """``F.embedding(index, table)`` whose backward sums the rows' gradients with
-    ``index_add_`` (on a CPU 2-8x faster than ``embedding_dense_backward``, which sorts the
-    half million indices of a batch first)."""
-
-    @staticmethod
-    def forward(ctx: Any, table: Tensor, index: Tensor) -> Tensor:
-        ctx.save_for_backward(index)
-        ctx.rows = table.shape[0]
-        return F.embedding(index, table)
-
-    @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:
-        (index,) = ctx.saved_tensors
-        width = grad.shape[-1]
-        rows = grad.new_zeros(ctx.rows, width)
-        return rows.index_add_(0, index.reshape(-1), grad.reshape(-1, width)), None
-
-
-def _lookup(table: Tensor, index: Tensor) -> Tensor:
-    """Rows of ``table`` (R, W) at ``index`` (...) -> (..., W), differentiable in ``table``."""
-    if table.device.type == "cpu" and table.requires_grad and torch.is_grad_enabled():
-        return cast(Tensor, _RowLookup.apply(table, index))
-    return F.embedding(index, table)
-
-
 class _EngineCoarseFusion(torch.autograd.Function):
     """``QualityFusion._coarse_torch`` by the engine: the constant inputs (probabilities,
     labels, horizons, trust columns, gate_init) first, then the four tables it is
@@ -234,16 +209,19 @@ class _EngineCoarseFusion(torch.autograd.Function):
         embed: Tensor,
     ) -> tuple[Tensor, Tensor]:
         tensors = (probs, bev, vq, horizon, trust, gate_table, alpha, pair, embed)
-        ctx.inputs = p, b, v, h, q, g, a, pr, e = tuple(_engine_array(t) for t in tensors)
+        ctx.save_for_backward(*tensors)  # autograd then refuses them changed in place
         ctx.gate_init = float(gate_init)
-        fused, part, ctx.gates = _bevflow.fusion_forward_voxels(
+        p, b, v, h, q, g, a, pr, e = (_engine_array(t) for t in tensors)
+        fused, part, gates = _bevflow.fusion_forward_voxels(
             p, b, v, h, q, g, a, pr, e, gate_init=ctx.gate_init, threads=torch.get_num_threads()
         )
+        ctx.gates = gates
         return torch.from_numpy(fused), torch.from_numpy(part)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx: Any, grad_fused: Tensor, grad_part: Tensor) -> tuple[Tensor | None, ...]:
-        p, b, v, h, q, g, a, pr, e = ctx.inputs
+        p, b, v, h, q, g, a, pr, e = (_engine_array(t) for t in ctx.saved_tensors)
         grads = _bevflow.fusion_backward_voxels(
             p,
             b,
@@ -261,6 +239,16 @@ class _EngineCoarseFusion(torch.autograd.Function):
             threads=torch.get_num_threads(),
         )
         return (None,) * 6 + tuple(torch.from_numpy(g) for g in grads)
+
+
+def _engine_runs(probs: Tensor, trust: Tensor | None) -> bool:
+    """Whether the coarse fusion runs in the engine: on a CPU, where neither the
+    probabilities nor the trust maps need a gradient (the engine differentiates the tables
+    only; both come from frozen stages today)."""
+    wants_grad = torch.is_grad_enabled() and (
+        probs.requires_grad or (trust is not None and trust.requires_grad)
+    )
+    return probs.device.type == "cpu" and not wants_grad
 
 
 def _engine_array(t: Tensor) -> Any:
@@ -354,8 +342,8 @@ class QualityFusion(nn.Module):
         """Every gate parameter a voxel reads, by (horizon, height, BEV label, VQ label), as
         one table (F * Z * C * C, 2 * G): for the gate at the BEV label and at the VQ label,
         the weights of the voxel's G gate features ``[1, p_vq(v), p_vq(b), q_1 .. q_Q]``
-        (:meth:`_gate_features`). One row lookup per voxel (and one ``index_add_`` in the
-        backward) replaces a dozen gathers of one to four floats."""
+        (:meth:`_gate_features`): one row lookup per voxel instead of a dozen gathers of one
+        to four floats (the engine reads the same table, shaped (F, Z, C, C, 2, G))."""
         c = NUM_LABELS
         label = torch.arange(c, device=self.gate_pair.device)
         b_idx, v_idx = label[:, None], label[None, :]  # the (BEV, VQ) pair as (C, C) grids
@@ -402,7 +390,7 @@ class QualityFusion(nn.Module):
         frames = int(horizon.max()) + 1
         slot = horizon[:, None, None, None] * z + torch.arange(z, device=bev.device)
         index = (slot * c + bev) * c + vq  # (N, X, Y, Z)
-        rows = _lookup(self._gate_table(frames, z), index)
+        rows = F.embedding(index, self._gate_table(frames, z))
         rows = rows.unflatten(-1, (2, -1))  # (N, X, Y, Z, 2, G)
         features = self._gate_features(p_vq, p_bev, trust)[..., None, :]  # (N, X, Y, Z, 1, G)
         return torch.sigmoid((rows * features).sum(-1) + self.cfg.gate_init)
@@ -428,9 +416,9 @@ class QualityFusion(nn.Module):
         fused = alpha_at * torch.stack([1 - w[..., 0], w[..., 1]], -1)  # (N, X, Y, Z, 2)
         fused_bev, fused_vq = fused.unbind(-1)
         pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
-        part = _lookup(pair_table.flatten(0, 1), bev * c + vq)
-        part = part.addcmul_(_lookup(self.embed_fused, bev), fused_bev[..., None])
-        return fused, part.addcmul_(_lookup(self.embed_fused, vq), fused_vq[..., None])
+        part = F.embedding(bev * c + vq, pair_table.flatten(0, 1))
+        part = part.addcmul_(F.embedding(bev, self.embed_fused), fused_bev[..., None])
+        return fused, part.addcmul_(F.embedding(vq, self.embed_fused), fused_vq[..., None])
 
     def _coarse_engine(
         self,
@@ -506,7 +494,7 @@ class QualityFusion(nn.Module):
         labels = torch.stack([bev, vq], dim=-1)  # (N, X, Y, Z, 2): the two labels
         trust = None if quality is None else quality.reshape(n, -1, x, y).float()  # (N, Q, X, Y)
         alpha = self.class_weights(vq)  # (N, C)
-        coarse = self._coarse_engine if probs.device.type == "cpu" else self._coarse_torch
+        coarse = self._coarse_engine if _engine_runs(probs, trust) else self._coarse_torch
         fused, pair_part = coarse(probs, bev, vq, horizon, trust, alpha)
         voxel = self.embed_probs(probs) + pair_part  # (N, X, Y, Z, D)
         folded = voxel.permute(0, 3, 4, 1, 2).reshape(n, -1, x, y)  # (N, Z * D, X, Y)

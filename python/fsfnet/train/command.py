@@ -79,7 +79,6 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    keep_freed_memory()
     saved = args.out / "config.json"
     # a resumed run continues with its own config, not the preset's defaults
     keep_saved = args.resume and args.config is None and saved.is_file()
@@ -87,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
     stages = STAGES if args.stage == "all" else (args.stage,)
     run = StageRun(args.data, args.out, stages, resume=args.resume, overwrite=args.overwrite)
     ctx = init_distributed(args.device)
+    if ctx.device.type == "cpu":
+        keep_freed_memory()
     if keep_saved and ctx.is_main:
         changes = f", changed by {len(args.overrides)} --set" if args.overrides else ""
         print(f"resuming with the run's config {saved}{changes}")

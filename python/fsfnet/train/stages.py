@@ -42,10 +42,12 @@ M = TypeVar("M", bound=nn.Module)
 # was 0.1 m worse than its constant-acceleration start on the test scenes).
 PLANNING_KEEP_MARGIN = 0.02
 # ... and only if it beats the extrapolation it corrects (its untrained self) window by
-# window: the mean gain in L2 over the validation windows at least this many standard
-# errors above zero. Measured: a head 12.6 % better than constant acceleration on the demo's
-# six validation windows was worse on the whole validation scene (0.990 against 0.968 m)
-# and on the test scenes (0.954 against 0.841 m, better in 9 of 46 windows).
+# window: the mean gain in L2 at least this many standard errors above zero, the error taken
+# over blocks of history + future consecutive windows (windows one frame apart share all but
+# a frame; blocks of them far less), so that one stretch of road does not count many times.
+# Measured: a head 12.6 % better than constant acceleration on the demo's six validation
+# windows was worse on the whole validation scene (0.990 against 0.968 m) and on the test
+# scenes (0.954 against 0.841 m, better in 9 of 46 windows).
 PLANNING_SIGNIFICANCE = 2.0
 T = TypeVar("T")
 
@@ -578,7 +580,7 @@ class FusionStage(Stage):
             "planning_l2": planning_l2,  # of the weights the head holds from here on
             "planning_l2_trained": trained_l2,  # of the weights it was validated with
             "planning_l2_start": float(windows[:, 1].mean()),  # of its extrapolation
-            "planning_gain_t": _gain_t(windows[:, 1] - windows[:, 0]),
+            "planning_gain_t": _gain_t(windows[:, 1] - windows[:, 0], self._block()),
             **_scores(fused_m),
             **_scores(bev_m, "bevflow_"),
             **_scores(vq_m, "vq_"),
@@ -601,6 +603,10 @@ class FusionStage(Stage):
         """A copy of the planning head's weights."""
         return {k: v.detach().clone() for k, v in self.model.planning.state_dict().items()}
 
+    def _block(self) -> int:
+        """Consecutive validation windows per block of :func:`_gain_t`."""
+        return self.cfg.data.history + self.cfg.data.future
+
     def _keep_best_planning(self, head: np.ndarray, start: np.ndarray) -> float:
         """``train.planning_keep_best``: remember the planning head's weights when their
         validation L2 (``head``, per window) is the lowest so far by
@@ -612,20 +618,22 @@ class FusionStage(Stage):
             self._best_planning = (l2, self._planning_snapshot())
             return l2
         lower = l2 < (1 - PLANNING_KEEP_MARGIN) * self._best_planning[0]
-        if lower and _gain_t(start - head) >= PLANNING_SIGNIFICANCE:
+        if lower and _gain_t(start - head, self._block()) >= PLANNING_SIGNIFICANCE:
             self._best_planning = (l2, self._planning_snapshot())
             return l2
         self.model.planning.load_state_dict(self._best_planning[1])
         return self._best_planning[0]
 
 
-def _gain_t(gain: np.ndarray) -> float:
-    """The mean of per-window ``gain`` over its standard error (0 for fewer than two
-    windows; the error is at least 1e-9 m, so equal gains give a large finite value)."""
-    if gain.size < 2:
+def _gain_t(gain: np.ndarray, block: int = 1) -> float:
+    """The mean of per-window ``gain`` over its standard error, taken over the means of
+    blocks of ``block`` consecutive windows (the last block may be shorter); 0 for fewer than
+    two blocks. The error is at least 1e-9 m, so equal gains give a large finite value."""
+    means = np.array([gain[i : i + block].mean() for i in range(0, gain.size, max(block, 1))])
+    if means.size < 2:
         return 0.0
-    error = max(float(gain.std(ddof=1)) / float(np.sqrt(gain.size)), 1e-9)
-    return float(gain.mean()) / error
+    error = max(float(means.std(ddof=1)) / float(np.sqrt(means.size)), 1e-9)
+    return float(means.mean()) / error
 
 
 def _stacked(entries: list[torch.Tensor | None], device: torch.device) -> torch.Tensor | None:
