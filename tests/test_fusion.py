@@ -95,6 +95,17 @@ def test_every_parameter_gets_a_gradient() -> None:
     assert missing == [], missing
 
 
+def _with_random_gates(fusion: QualityFusion) -> QualityFusion:
+    """``fusion`` with every gate table drawn from N(0, 1) (they start at zero)."""
+    with torch.no_grad():
+        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
+            param.normal_()
+        assert fusion.gate_quality is not None
+        fusion.gate_quality.normal_()
+        fusion.gate_horizon.normal_()
+    return fusion
+
+
 def _plain_fusion_loss(
     fusion: QualityFusion,
     bev: torch.Tensor,
@@ -137,17 +148,12 @@ def _plain_fusion_loss(
 
 
 def test_every_gradient_matches_the_fusion_written_out_plainly() -> None:
-    # The fusion's table lookups, fused cross-entropy and index_add_ backward against the
-    # equations done one gather at a time by autograd (trust maps on, Lovasz on all voxels).
+    # The fusion's table lookups, the engine's coarse fusion and fused cross-entropy against
+    # the equations done one gather at a time by autograd (trust maps on, Lovasz on all voxels).
     torch.manual_seed(2)
     cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True, lovasz_voxels=None)
-    fusion = QualityFusion(cfg, heights=16)
+    fusion = _with_random_gates(QualityFusion(cfg, heights=16))
     with torch.no_grad():
-        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
-            param.normal_()
-        assert fusion.gate_quality is not None
-        fusion.gate_quality.normal_()
-        fusion.gate_horizon.normal_()
         fusion.rank_log_weight.normal_(std=0.5)
         torch.nn.init.normal_(fusion.head.weight, std=0.1)
     bev, probs, target = _inputs(b=2, f=3, x=8, y=6, seed=9)
@@ -173,13 +179,7 @@ def test_the_engines_coarse_fusion_equals_torchs() -> None:
     # The CPU path (the engine, forward and backward) against the torch path CUDA runs.
     torch.manual_seed(4)
     cfg = dataclasses.replace(PAPER_INPUTS, quality_inputs=True)
-    fusion = QualityFusion(cfg, heights=16)
-    with torch.no_grad():
-        for param in (fusion.gate_pair, fusion.gate_confidence, fusion.gate_height):
-            param.normal_()
-        assert fusion.gate_quality is not None
-        fusion.gate_quality.normal_()
-        fusion.gate_horizon.normal_()
+    fusion = _with_random_gates(QualityFusion(cfg, heights=16))
     bev, probs, _ = _inputs(b=2, f=3, x=8, y=6, seed=5)
     n = 6
     probs = probs.movedim(2, -1).reshape(n, 8, 6, 16, C)
