@@ -395,6 +395,10 @@ class QualityFusion(nn.Module):
         features = self._gate_features(p_vq, p_bev, trust)[..., None, :]  # (N, X, Y, Z, 1, G)
         return torch.sigmoid((rows * features).sum(-1) + self.cfg.gate_init)
 
+    def _pair_table(self) -> Tensor:
+        """``embed_bev(b) + embed_vq(v)`` of every label pair, (C_bev, C_vq, D)."""
+        return self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+
     def _coarse_torch(
         self,
         probs: Tensor,
@@ -415,7 +419,7 @@ class QualityFusion(nn.Module):
         alpha_at = alpha.gather(1, labels.reshape(alpha.shape[0], -1)).view_as(w)
         fused = alpha_at * torch.stack([1 - w[..., 0], w[..., 1]], -1)  # (N, X, Y, Z, 2)
         fused_bev, fused_vq = fused.unbind(-1)
-        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+        pair_table = self._pair_table()
         part = F.embedding(bev * c + vq, pair_table.flatten(0, 1))
         part = part.addcmul_(F.embedding(bev, self.embed_fused), fused_bev[..., None])
         return fused, part.addcmul_(F.embedding(vq, self.embed_fused), fused_vq[..., None])
@@ -439,7 +443,7 @@ class QualityFusion(nn.Module):
             columns = probs.new_zeros(n, x * y, 0)
         else:
             columns = trust.permute(0, 2, 3, 1).reshape(n, x * y, -1)  # (N, X * Y, Q)
-        pair_table = self.embed_bev.weight[:, None, :] + self.embed_vq.weight[None, :, :]
+        pair_table = self._pair_table()
         fused, part = _EngineCoarseFusion.apply(
             probs.reshape(n, x * y, z, c),
             bev.reshape(n, x * y, z),
