@@ -79,7 +79,8 @@ def demo_table(args: argparse.Namespace) -> None:
         f"VQ-Mamba - Copy-Paste: mIoU {gap('vq-mamba', 'copy', 'miou')}; "
         f"IoU {gap('vq-mamba', 'copy', 'iou')}"
     )
-    for bev in ("bevflow", "bevflow-poses"):  # the paper's; the one a past-pose model reads
+    # the paper's; the ones a past-pose model reads (single homography, per object)
+    for bev in ("bevflow", "bevflow-poses", "bevflow-instances-poses"):
         if bev in methods:
             best = (bev, "vq-mamba")
             print(

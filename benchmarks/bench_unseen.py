@@ -54,7 +54,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.demo / "train" / "fusion" / "best.pt"
-    baselines = ("copy", "bevflow", "bevflow-poses")
+    # the paper's BEV flow and both past-pose ones (the tiny preset reads the per-object one)
+    baselines = ("copy", "bevflow", "bevflow-poses", "bevflow-instances-poses")
     methods: list[Method] = [build_method(n, None) for n in baselines]
     methods += [build_method(n, str(checkpoint), "cpu") for n in ("vq-mamba", "fsfnet")]
     if args.ablation:
@@ -89,7 +90,7 @@ def main() -> None:
         started = time.perf_counter()
         # the street has no poses: its learned rows estimate the ego motion (and warn)
         posed = "rel_motion" in windows[0]
-        tables = score(windows, [m for m in methods if posed or m.name != "bevflow-poses"])
+        tables = score(windows, [m for m in methods if posed or not m.name.endswith("-poses")])
         seconds = time.perf_counter() - started
         print(f"\n{title}: {(len(windows) + 1) // 2} windows ({seconds:.0f} s)")
         print(markdown(tables))

@@ -13,7 +13,15 @@ from fsfnet.demo import _ensure_data
 
 GRID = (32, 32, 16)
 
-METHODS = ("copy", "bevflow", "bevflow-poses", "bevflow-instances", "vq-mamba", "fsfnet")
+METHODS = (
+    "copy",
+    "bevflow",
+    "bevflow-poses",
+    "bevflow-instances",
+    "bevflow-instances-poses",
+    "vq-mamba",
+    "fsfnet",
+)
 
 
 def test_demo_writes_table_results_and_pictures(
@@ -62,7 +70,7 @@ def test_demo_writes_table_results_and_pictures(
     assert "generating" not in capsys.readouterr().out
 
 
-def test_demo_ablation_reports_the_no_vq_and_per_object_fusions_beside_fsfnet(
+def test_demo_ablation_reports_the_no_vq_and_single_homography_fusions_beside_fsfnet(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "demo"
@@ -71,15 +79,15 @@ def test_demo_ablation_reports_the_no_vq_and_per_object_fusions_beside_fsfnet(
     args += ["--pictures", "0", "--ablation"]
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert "FSF-Net w/o VQ-Mamba" in printed and "FSF-Net, per-object BEV flow" in printed
+    assert "FSF-Net w/o VQ-Mamba" in printed and "FSF-Net, single-homography" in printed
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-instances"}
-    per_object = torch.load(
-        out / "train" / "fsfnet-instances" / "fusion" / "best.pt",
+    assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-last-pair"}
+    single = torch.load(
+        out / "train" / "fsfnet-last-pair" / "fusion" / "best.pt",
         map_location="cpu",
         weights_only=True,
     )
-    assert per_object["config"]["fusion"]["bev_motion"] == "instances"
+    assert single["config"]["fusion"]["bev_motion"] == "last-pair"
     checkpoint = torch.load(
         out / "train" / "no-vq" / "fusion" / "best.pt", map_location="cpu", weights_only=True
     )
@@ -88,6 +96,7 @@ def test_demo_ablation_reports_the_no_vq_and_per_object_fusions_beside_fsfnet(
         out / "train" / "fusion" / "best.pt", map_location="cpu", weights_only=True
     )
     assert main_run["config"]["fusion"]["vq_input"] is True
+    assert main_run["config"]["fusion"]["bev_motion"] == "instances"  # the tiny preset's
     # both fusions start from the same predictor
     predictor = [k for k in main_run["model"] if k.startswith("vq.predictor.")]
     assert all(torch.equal(main_run["model"][k], checkpoint["model"][k]) for k in predictor)

@@ -17,13 +17,14 @@ from fsfnet.ego_motion import (
     window_homographies,
 )
 from fsfnet.errors import InputError
-from fsfnet.evaluate.methods import build_method
+from fsfnet.evaluate.methods import build_method, input_baseline
 from fsfnet.geometry import (
     homography_from_motion,
     relative_motions,
     trajectory_in_frame,
     yaw_pose,
 )
+from fsfnet.labels import CLASS_NAMES, FREE
 from fsfnet.models.ego_align import align_history, alignment_homographies, history_homographies
 from fsfnet.models.fsfnet import FSFNet
 from fsfnet.testing import drive
@@ -150,6 +151,30 @@ def test_the_past_pose_baseline_forecasts_what_the_true_future_motion_gives() ->
     assert poses.shape == (1, 4, *GRID) and not np.array_equal(poses, estimated)
 
 
+def test_the_per_object_past_pose_baseline_carries_the_movers_on() -> None:
+    # an ego standing on a road while a car drives by 2 cells a frame: the per-object flow
+    # carries the car on, the single homography leaves it where it was last seen
+    frames = np.full((1, 8, *GRID), FREE, dtype=np.uint8)
+    frames[..., 0] = CLASS_NAMES.index("driveable_surface")
+    for t in range(8):
+        frames[0, t, 4 + 2 * t : 9 + 2 * t, 10:13, 1:3] = CLASS_NAMES.index("car")
+    standing = relative_motions(_accelerating(8, v0=0.0, accel=0.0))[None]
+    batch = {"history": frames[:, :4], "future": frames[:, 4:], "rel_motion": standing}
+    per_object = build_method("bevflow-instances-poses").predict(batch).labels
+    np.testing.assert_array_equal(per_object, frames[:, 4:])
+    single = build_method("bevflow-poses").predict(batch).labels
+    np.testing.assert_array_equal(single, np.repeat(frames[:, 3:4], 4, axis=1))
+
+
+def test_the_margins_are_taken_against_the_bev_flow_the_model_reads() -> None:
+    assert input_baseline(past_poses=True, bev_motion="instances") == "bevflow-instances-poses"
+    assert input_baseline(past_poses=True, bev_motion="last-pair") == "bevflow-poses"
+    assert input_baseline(past_poses=False, bev_motion="instances") == "bevflow-instances"
+    assert input_baseline(past_poses=False, bev_motion="last-pair") == "bevflow"
+    tiny = FSFNetConfig.preset("tiny")
+    assert input_baseline(tiny.data.past_poses, tiny.fusion.bev_motion) == "bevflow-instances-poses"
+
+
 def _model() -> FSFNet:
     torch.manual_seed(0)
     cfg = FSFNetConfig.preset("tiny").override([f"data.grid={list(GRID)}"])
@@ -162,7 +187,9 @@ def test_the_model_extrapolates_the_past_motion_it_is_given() -> None:
     history, past = batch["history"], batch["rel_motion"][:, :3]
     coming = future_motion(past, 4)
     bev = model.forecast(history, variant="bevflow", past_motion=past)
-    np.testing.assert_array_equal(bev, bevflow.forecast(history, steps=4, ego_motion=coming))
+    motion = model.cfg.fusion.bev_motion
+    expected_bev = bevflow.forecast(history, steps=4, motion=motion, ego_motion=coming)
+    np.testing.assert_array_equal(bev, expected_bev)
     frames, _ = model.vq.aligned(torch.from_numpy(history).long(), past)
     expected, _ = align_history(history, 4, window_homographies(past, 4, GRID))
     np.testing.assert_array_equal(frames.numpy(), expected)

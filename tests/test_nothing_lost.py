@@ -176,5 +176,5 @@ def test_a_demo_rerun_keeps_the_earlier_model_unless_told(
     assert not (out / "data").exists()  # refused before anything was written
     (out / "pictures").mkdir()
     (out / "pictures" / "old-0.png").write_bytes(b"png")
-    _check_earlier_run(out, overwrite=True)  # the training then empties the stage folders
+    _check_earlier_run(out, overwrite=True, ablation_names=())  # the training empties the stages
     assert not list((out / "pictures").iterdir())

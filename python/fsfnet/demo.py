@@ -22,12 +22,15 @@ if TYPE_CHECKING:
     from fsfnet.evaluate.runner import Results
     from fsfnet.train.trainer import FitResult
 
-METHODS = ("copy", "bevflow", "bevflow-poses", "bevflow-instances", "vq-mamba", "fsfnet")
-# The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
-ABLATIONS: dict[str, dict[str, Any]] = {
-    "no-vq": {"vq_input": False},  # the U-Net on BEV flow alone
-    "fsfnet-instances": {"bev_motion": "instances"},  # FSF-Net on the per-object BEV flow
-}
+METHODS = (
+    "copy",
+    "bevflow",
+    "bevflow-poses",
+    "bevflow-instances",
+    "bevflow-instances-poses",
+    "vq-mamba",
+    "fsfnet",
+)
 # Share of the training budget per stage (the rest of --minutes goes to data and evaluation).
 # The tokenizer gets the largest share (VQ-Mamba is only as good as its codes); the fusion
 # starts at the BEV-flow forecast and needs its ~100 steps to learn where to correct it.
@@ -73,8 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ablation",
         action="store_true",
         help="also train, each for as long as the main fusion and after it, the no-vq fusion "
-        "(VQ-Mamba's input held constant) and the fusion on the per-object BEV flow "
-        "(fusion.bev_motion=instances), and report both beside FSF-Net (adds their time)",
+        "(VQ-Mamba's input held constant) and the fusion on the other motion model of its "
+        "BEV-flow input (fsfnet-last-pair, the paper's single homography, beside the tiny "
+        "preset's per-object flow), and report both beside FSF-Net (adds their time)",
     )
     parser.add_argument(
         "--overwrite",
@@ -116,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     budget = args.minutes * 60.0
     out: Path = args.out
     cfg = _config(args)
-    _check_earlier_run(out, args.overwrite)  # before anything is written
+    # before anything is written
+    _check_earlier_run(out, args.overwrite, tuple(ablation_fusions(cfg)))
     out.mkdir(parents=True, exist_ok=True)
 
     data = _ensure_data(out / "data", cfg.data.grid, args)
@@ -134,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     ablations: dict[str, Path] = {}
     if args.ablation:
         seconds = STAGE_SHARES["fusion"] * _train_seconds(budget, budget)
-        for name, changes in ABLATIONS.items():
+        for name, changes in ablation_fusions(cfg).items():
             ablations[name] = _train_variant(
                 cfg, data, out / "train" / name, args.device, seconds, args.overwrite, changes
             )
@@ -147,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         "absent classes count 100)"
     )
     print(compact_table(results))
-    print(ordering_verdict(results, "bevflow-poses" if cfg.data.past_poses else "bevflow"))
+    print(ordering_verdict(results, fusion_input(cfg)))
     print(f"\ndemo finished in {time.perf_counter() - started:.0f} s; everything is in {out}/:")
     print("  results.json, results.csv, results.md   every score (per class, BEV, planning)")
     print("  pictures/                                BEV and 3D pictures of forecasts")
@@ -161,14 +166,30 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_earlier_run(out: Path, overwrite: bool) -> None:
+def ablation_fusions(cfg: FSFNetConfig) -> dict[str, dict[str, Any]]:
+    """The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
+    ``no-vq`` is the U-Net on BEV flow alone; the other is FSF-Net on the other motion model
+    of its BEV-flow input (``fsfnet-last-pair``, the paper's single homography, for the tiny
+    preset's per-object flow; ``fsfnet-instances`` for a single-homography model)."""
+    other = "last-pair" if cfg.fusion.bev_motion == "instances" else "instances"
+    return {"no-vq": {"vq_input": False}, f"fsfnet-{other}": {"bev_motion": other}}
+
+
+def fusion_input(cfg: FSFNetConfig) -> str:
+    """The baseline row that is the BEV-flow forecast FSF-Net of ``cfg`` reads."""
+    from fsfnet.evaluate.methods import input_baseline
+
+    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
+
+
+def _check_earlier_run(out: Path, overwrite: bool, ablation_names: tuple[str, ...]) -> None:
     """Refuse to replace an earlier demo's model or results unless ``overwrite``; with it,
     clear the pictures (the stage folders are emptied by the training, results rewritten)."""
     from fsfnet.errors import InputError
     from fsfnet.train.runner import StageRun, earlier_run
 
     runs = [StageRun(out / "data", out / "train")]
-    runs += [StageRun(out / "data", out / "train" / name, ("fusion",)) for name in ABLATIONS]
+    runs += [StageRun(out / "data", out / "train" / n, ("fusion",)) for n in ablation_names]
     earlier = [p for p in (out / "results.json",) if p.is_file()]
     earlier += [path for run in runs for path in earlier_run(run)]
     if not earlier:
@@ -329,7 +350,7 @@ def _evaluate(
     if args.pictures:
         from fsfnet import viz
 
-        viz.draw_examples(results.examples, out / "pictures")
+        viz.draw_examples(results.examples, out / "pictures", bev_input=fusion_input(cfg))
     return results
 
 
@@ -407,8 +428,8 @@ def predictor_summary(checkpoint: Path) -> str:
 
 def ordering_verdict(results: Results, bev: str = "bevflow") -> str:
     """One line: is FSF-Net above both of its coarse forecasts in mIoU at every horizon?
-    ``bev`` names the BEV-flow row FSF-Net reads (``bevflow-poses`` for a model with
-    ``data.past_poses``: the paper's BEV flow would flatter it)."""
+    ``bev`` names the BEV-flow row FSF-Net reads (:func:`fusion_input`; for a model with
+    ``data.past_poses`` the paper's BEV flow would flatter it)."""
     methods = results.methods
     if not {"fsfnet", bev, "vq-mamba"} <= methods.keys():
         return ""

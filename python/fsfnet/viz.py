@@ -364,6 +364,7 @@ def draw_examples(
     out_dir: str | Path,
     voxel_size: float = VOXEL_SIZE,
     voxels: int = 1,
+    bev_input: str | None = None,
 ) -> list[Path]:
     """Pictures of evaluation examples (:class:`fsfnet.evaluate.runner.Example`), given as
     a sequence or as the :class:`~fsfnet.evaluate.runner.Results` that kept them.
@@ -373,7 +374,8 @@ def draw_examples(
     forecast at Next-1) for the first ``voxels`` examples, named ``{scene}_t{start}_bev.png``
     / ``_sources.png`` / ``_3d.png`` (by
     position, ``sample_{i}``, when a sample does not say where it comes from). Returns the
-    written paths.
+    written paths. ``bev_input`` names the BEV-flow row FSF-Net read, for the sources map
+    (None: ``bevflow-poses`` where it was scored, else ``bevflow``).
     """
     from fsfnet.evaluate.methods import display_name
 
@@ -403,9 +405,9 @@ def draw_examples(
                 ego_poses=sample.get("ego_poses"),
             )
         )
-        # the BEV flow FSF-Net read: the past-pose one where it was scored (a model with
-        # data.past_poses reads it), else the paper's
-        bev_row = "bevflow-poses" if "bevflow-poses" in example.labels else "bevflow"
+        bev_row = bev_input
+        if bev_row is None:  # a model with data.past_poses reads the past-pose flow
+            bev_row = "bevflow-poses" if "bevflow-poses" in example.labels else "bevflow"
         sources = (bev_row, "vq-mamba", "fsfnet")
         if all(k in example.labels for k in sources):
             bev, vq, fused = (example.labels[k] for k in sources)

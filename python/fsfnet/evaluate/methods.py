@@ -2,8 +2,9 @@
 
 A method takes a batch (the sample dict of docs/contracts.md, stacked along a batch axis,
 as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by name:
-``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances``, ``bevflow-poses`` and the
-learned ones from a checkpoint (:class:`ModelMethod`, over ``FSFNet.forecast``).
+``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances``, ``bevflow-poses``,
+``bevflow-instances-poses`` and the learned ones from a checkpoint (:class:`ModelMethod`,
+over ``FSFNet.forecast``).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ BASELINES: tuple[str, ...] = (
     "bevflow-cv",
     "bevflow-instances",
     "bevflow-poses",
+    "bevflow-instances-poses",
 )
 DISPLAY_NAMES: dict[str, str] = {
     "copy": "Copy-Paste",
@@ -33,11 +35,13 @@ DISPLAY_NAMES: dict[str, str] = {
     "bevflow-cv": "BEV-Flow (const. vel.)",
     "bevflow-instances": "BEV-Flow (per object)",
     "bevflow-poses": "BEV-Flow (past poses)",
+    "bevflow-instances-poses": "BEV-Flow (per object, past poses)",
     "vq-mamba": "VQ-Mamba",
     "fsfnet": "FSF-Net",
     "no-fusion": "w/o Quality-Fusion",
     "no-vq": "FSF-Net w/o VQ-Mamba",
     "fsfnet-instances": "FSF-Net, per-object BEV flow",
+    "fsfnet-last-pair": "FSF-Net, single-homography BEV flow",
     "constant-velocity": "Constant velocity",
     "constant-acceleration": "Constant acceleration",
 }
@@ -190,7 +194,8 @@ def build_method(
     """A forecasting method by name.
 
     ``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances`` (movers carried by their
-    own motion) and ``bevflow-poses`` (the ego motion from the past poses) need nothing; any
+    own motion), ``bevflow-poses`` (the ego motion from the past poses) and
+    ``bevflow-instances-poses`` (both) need nothing; any
     other name (``fsfnet``, ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net
     ``checkpoint``.
     """
@@ -204,6 +209,8 @@ def build_method(
         return BEVFlow("bevflow-instances", motion="instances", ego_motion=ego_motion)
     if name == "bevflow-poses":
         return BEVFlow("bevflow-poses", ego_motion=ego_motion, past_poses=True)
+    if name == "bevflow-instances-poses":
+        return BEVFlow(name, motion="instances", ego_motion=ego_motion, past_poses=True)
     from fsfnet.models.fsfnet import VARIANTS, FSFNet  # lazily: imports torch
 
     learned = tuple(v for v in VARIANTS if v not in BASELINES)
@@ -218,6 +225,16 @@ def build_method(
         )
 
     return ModelMethod(FSFNet.load(checkpoint, device), name, ego_motion=ego_motion)
+
+
+def input_baseline(past_poses: bool, bev_motion: str) -> str:
+    """The baseline that is FSF-Net's BEV-flow input with no learning, for a model with
+    ``data.past_poses`` and ``fusion.bev_motion``: the row its margins are taken against."""
+    if past_poses:  # the known ego motion replaces the estimated one, whatever estimates it
+        return "bevflow-instances-poses" if bev_motion == "instances" else "bevflow-poses"
+    return {"instances": "bevflow-instances", "constant-velocity": "bevflow-cv"}.get(
+        bev_motion, "bevflow"
+    )
 
 
 def display_name(name: str) -> str:

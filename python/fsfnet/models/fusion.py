@@ -122,11 +122,15 @@ class FusionConfig:
         # skip_scale 1: the BEV label leads by under one logit at the start, so the ~100
         # steps of a CPU run can move the U-Net's corrections past it (at 4 they could not)
         # quality_inputs and trust_floor: the fusion on worlds it was not trained on (README)
+        # bev_motion "instances": with the ego motion of the past poses, the movers are most
+        # of what the single homography gets wrong at Next-1 (docs/internals.md, the error
+        # budget); the demo trains the paper's "last-pair" beside it with --ablation
         return cls(
             voxel_dim=4,
             channels=(16, 24, 32, 48, 64),
             skip_scale=1.0,
             lovasz_voxels=32_768,
+            bev_motion="instances",
             quality_inputs=True,
             # the floor the demo's training world calibrates to (its lowest window 0.896 less
             # the margin), the value a model built without training starts with
