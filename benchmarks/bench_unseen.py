@@ -137,14 +137,19 @@ def score(windows: Any, methods: list[Method]) -> dict[str, dict[str, OccupancyM
     return tables
 
 
-def markdown(tables: dict[str, dict[str, OccupancyMetrics]]) -> str:
+def markdown(
+    tables: dict[str, dict[str, OccupancyMetrics]], horizons: tuple[int, ...] = (4,)
+) -> str:
+    """One row per method: every horizon on all voxels, then the band and the rest at
+    ``horizons``."""
     head = "| Method | " + " | ".join(f"Next-{h} IoU / mIoU" for h in range(1, 5))
-    lines = [head + " | band Next-4 IoU / mIoU | rest Next-4 IoU / mIoU |", "|---" * 7 + "|"]
+    split = [f"{part} Next-{h} IoU / mIoU" for part in ("band", "rest") for h in horizons]
+    lines = [head + " | " + " | ".join(split) + " |", "|---" * (5 + len(split)) + "|"]
     for name, parts in tables.items():
         cells = [f"{h.iou:.2f} / {h.miou:.2f}" for h in parts["all"].compute().horizons]
         for part in ("band", "rest"):
-            last = parts[part].compute().horizons[-1]
-            cells.append(f"{last.iou:.2f} / {last.miou:.2f}")
+            report = parts[part].compute().horizons
+            cells += [f"{report[h - 1].iou:.2f} / {report[h - 1].miou:.2f}" for h in horizons]
         lines.append(f"| {display_name(name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

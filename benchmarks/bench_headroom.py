@@ -1,0 +1,155 @@
+"""Where a learned forecast can still gain over the BEV flow FSF-Net reads: an error budget.
+
+On a demo's held-out test scenes (every other window, as the demo scores them), beside the
+BEV-flow forecasts a vehicle can make (the ego motion extrapolated from its past poses, one
+homography or per object) it scores the same forecasts given what no forecaster has: the true
+future ego motion. The gaps say what each error source costs: the ego's unknown future
+motion (true against extrapolated) and the movers (per object against one homography). With
+the demo's checkpoint it adds VQ-Mamba, FSF-Net and an oracle of the two inputs (each voxel
+takes VQ-Mamba's label where that is right, else BEV flow's: the best a per-voxel gate could
+do) and the decoded true future codes (the best a code predictor could do with this
+tokenizer), every score split into the band entering the grid and the rest (as
+``bench_unseen.py``), and, in the columns BEV flow saw, who is right where the two inputs
+disagree, by VQ-Mamba's confidence: where BEV flow is right more often at every confidence,
+VQ-Mamba carries nothing there a gate could use.
+
+    python benchmarks/bench_headroom.py --demo fsfnet-demo        # after `fsfnet demo`
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench_unseen import markdown, score
+from fsfnet.data.occ3d import OccWindows
+from fsfnet.ego_motion import past_ego_motion
+from fsfnet.evaluate.methods import BEVFlow, Method, Prediction, build_method, input_baseline
+from fsfnet.models.fsfnet import FSFNet
+
+CONFIDENCE_BINS = (0.0, 0.5, 0.7, 0.9, 1.0)
+
+
+class InputOracle:
+    """Per voxel VQ-Mamba's label where it is right, else the BEV-flow input's: reads the
+    ground truth, so it is an upper bound of any gate between the two, not a forecast."""
+
+    name = "oracle of the two inputs"
+
+    def __init__(self, model: FSFNet) -> None:
+        self.model = model
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        bev, probs, _ = _inputs(self.model, batch)
+        vq = probs.argmax(1)
+        return Prediction(labels=np.where(vq == batch["future"][0], vq, bev)[None])
+
+
+class TokenizerCeiling:
+    """VQ-Mamba's forecast were its predictor perfect: the true future frames' codes (in the
+    context the predictor is trained to forecast them in), decoded. Reads the ground truth:
+    the ceiling of any code predictor with this tokenizer, not a forecast."""
+
+    name = "true future codes, decoded"
+
+    def __init__(self, model: FSFNet) -> None:
+        self.model = model
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        cfg = self.model.cfg
+        past = past_ego_motion(batch, cfg.data.history) if cfg.data.past_poses else None
+        history, future = (torch.from_numpy(batch[k]).long() for k in ("history", "future"))
+        with torch.no_grad():
+            _, codes = self.model.vq.target_codes(history, future, past)
+            labels = self.model.vq.tokenizer.decode(codes).argmax(2)
+        return Prediction(labels=labels.to(torch.uint8).numpy())
+
+
+def _inputs(model: FSFNet, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """FSF-Net's two inputs of one window: BEV labels (F, X, Y, Z), VQ-Mamba's probabilities
+    (F, C, X, Y, Z) and where the warp saw inside the grid (F, X, Y)."""
+    past = past_ego_motion(batch, model.cfg.data.history) if model.cfg.data.past_poses else None
+    history = batch["history"].astype(np.uint8)
+    with torch.no_grad():
+        probs, quality = model.vq_forecast_with_quality(torch.from_numpy(history).long(), past)
+    bev = model.bev_forecast(history, None, past)[0]
+    if quality is None:
+        covered = np.ones(bev.shape[:3], dtype=bool)
+    else:
+        covered = quality[0, :, 0].numpy() > 0.5
+    return bev, probs[0].numpy(), covered
+
+
+def disagreements(model: FSFNet, windows: Any) -> str:
+    """In covered columns, where VQ-Mamba's label differs from the BEV input's: how often each
+    (and FSF-Net) is right, per horizon and VQ-Mamba confidence bin."""
+    bins = len(CONFIDENCE_BINS) - 1
+    counts = np.zeros((model.cfg.data.future, bins, 4))  # voxels, VQ right, BEV right, FSF right
+    for index in range(0, len(windows), 2):
+        batch = {k: v[None] for k, v in windows[index].items() if isinstance(v, np.ndarray)}
+        bev, probs, covered = _inputs(model, batch)
+        past = past_ego_motion(batch, model.cfg.data.history) if model.cfg.data.past_poses else None
+        fused = model.forecast(batch["history"][0], past_motion=None if past is None else past[0])
+        vq, confidence, future = probs.argmax(1), probs.max(1), batch["future"][0]
+        differ = covered[..., None] & (vq != bev)  # (F, X, Y, Z)
+        which = np.clip(np.digitize(confidence, CONFIDENCE_BINS) - 1, 0, bins - 1)
+        for h in range(counts.shape[0]):
+            at = differ[h]
+            for b in range(bins):
+                pick = at & (which[h] == b)
+                right = [(x[h][pick] == future[h][pick]).sum() for x in (vq, bev, fused)]
+                counts[h, b] += [pick.sum(), *right]
+    lines = [
+        "| Next | VQ-Mamba confidence | voxels | VQ-Mamba right | BEV flow right | FSF-Net right |",
+        "|---|---|---|---|---|---|",
+    ]
+    for h in range(counts.shape[0]):
+        for b in range(bins):
+            n, vq_right, bev_right, fsf_right = counts[h, b]
+            if n:
+                span = f"{CONFIDENCE_BINS[b]:.1f}-{CONFIDENCE_BINS[b + 1]:.1f}"
+                lines.append(
+                    f"| {h + 1} | {span} | {int(n)} | {vq_right / n:.1%} | {bev_right / n:.1%} "
+                    f"| {fsf_right / n:.1%} |"
+                )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--demo", type=Path, required=True, help="output folder of fsfnet demo")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    checkpoint = args.demo / "train" / "fusion" / "best.pt"
+    model = FSFNet.load(checkpoint, "cpu")
+    cfg = model.cfg
+    windows = OccWindows(
+        args.demo / "data", "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid
+    )
+    methods: list[Method] = [
+        build_method("bevflow-poses"),
+        BEVFlow("bevflow-true-motion", ego_motion=True),
+        build_method("bevflow-instances-poses"),
+        BEVFlow("bevflow-instances-true-motion", motion="instances", ego_motion=True),
+        build_method("vq-mamba", str(checkpoint), "cpu"),
+        build_method("fsfnet", str(checkpoint), "cpu"),
+        InputOracle(model),
+        TokenizerCeiling(model),
+    ]
+    started = time.perf_counter()
+    tables = score(windows, methods)
+    reads = input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
+    print(f"{(len(windows) + 1) // 2} test windows of {args.demo}, FSF-Net reads {reads}\n")
+    print(markdown(tables, horizons=(1, 4)))
+    print("\nIn the columns BEV flow saw, where VQ-Mamba's label differs from the BEV input's:\n")
+    print(disagreements(model, windows))
+    print(f"\n({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
