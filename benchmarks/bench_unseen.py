@@ -54,8 +54,15 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.demo / "train" / "fusion" / "best.pt"
-    # the paper's BEV flow and both past-pose ones (the tiny preset reads the per-object one)
-    baselines = ("copy", "bevflow", "bevflow-poses", "bevflow-instances-poses")
+    # the paper's BEV flow, the per-object one, and both on the past poses (the tiny preset
+    # reads the per-object one: on the past poses where a world has them, else estimated)
+    baselines = (
+        "copy",
+        "bevflow",
+        "bevflow-instances",
+        "bevflow-poses",
+        "bevflow-instances-poses",
+    )
     methods: list[Method] = [build_method(n, None) for n in baselines]
     methods += [build_method(n, str(checkpoint), "cpu") for n in ("vq-mamba", "fsfnet")]
     if args.ablation:

@@ -80,6 +80,7 @@ def test_demo_ablation_reports_the_no_vq_and_single_homography_fusions_beside_fs
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "FSF-Net w/o VQ-Mamba" in printed and "FSF-Net, single-homography" in printed
+    assert "the better of its inputs BEV-Flow (per object, past poses) and VQ-Mamba" in printed
     results = json.loads((out / "results.json").read_text())
     assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-last-pair"}
     single = torch.load(

@@ -328,3 +328,25 @@ def test_data_sizes_default_to_the_checkpoints(dataset: Path, tmp_path: Path) ->
         checkpoint.write_bytes(damaged)
         with pytest.raises(CheckpointError, match=r"model\.pt: not a torch checkpoint"):
             open_data(parser.parse_args(base))
+
+
+def test_the_pictures_compare_fsfnet_with_the_bev_flow_its_checkpoint_reads(
+    tmp_path: Path,
+) -> None:
+    import argparse
+
+    import torch
+
+    from fsfnet.evaluate.command import sources_row
+
+    layout = {"format": "fsfnet-checkpoint", "version": 1, "stage": "", "step": 0, "epoch": 0}
+    checkpoint = tmp_path / "model.pt"
+    for past_poses, motion, row in (
+        (True, "instances", "bevflow-instances-poses"),
+        (True, "last-pair", "bevflow-poses"),
+        (False, "last-pair", "bevflow"),
+    ):
+        config = {"data": {"past_poses": past_poses}, "fusion": {"bev_motion": motion}}
+        torch.save({**layout, "config": config, "model": {}}, checkpoint)
+        assert sources_row(argparse.Namespace(checkpoint=str(checkpoint))) == row
+    assert sources_row(argparse.Namespace(checkpoint=None)) is None

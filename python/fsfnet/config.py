@@ -137,7 +137,8 @@ class TrainConfig:
     # that are low-trust windows, their world disguised (fixed per window: 0-3 pairs of
     # classes swapped, the world moved -2..2 voxel levels up or down) in what VQ-Mamba reads,
     # and with low_trust_relabel="world" also in the BEV-flow input and the target. The BEV
-    # flow, which reads heights only, stays right there; VQ-Mamba, which never saw such a
+    # flow, which reads the heights (and, per object, which classes may move), forecasts it
+    # as any world there (a mover relabelled static stays put); VQ-Mamba, which never saw such a
     # world, codes and forecasts it badly. The fusion learns to fall back to BEV flow where
     # its trust maps (fusion.quality_inputs) say VQ-Mamba fails, and ("world") to keep the
     # input's labels and heights rather than what a town usually looks like. 0: off (paper).

@@ -160,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
     print("  data/                                    the synthetic dataset (Occ3D layout)")
     grid = " ".join(map(str, cfg.data.grid))
     print(
-        f"next: fsfnet eval --data {data} --grid {grid} --method copy,bevflow,vq-mamba,fsfnet "
+        f"next: fsfnet eval --data {data} --grid {grid} "
+        f"--method copy,{fusion_input(cfg)},vq-mamba,fsfnet "
         f"--checkpoint {checkpoint}"
     )
     return 0
@@ -335,7 +336,8 @@ def _evaluate(
     windows = OccWindows(data, "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
     test = EveryOther(windows)
     device = None if args.device == "auto" else args.device
-    methods: list[Method] = [build_method(name, str(checkpoint), device) for name in METHODS]
+    names = METHODS if fusion_input(cfg) in METHODS else (*METHODS, fusion_input(cfg))
+    methods: list[Method] = [build_method(name, str(checkpoint), device) for name in names]
     for name, variant in (ablations or {}).items():
         methods.append(Renamed(name, build_method("fsfnet", str(variant), device)))
     results = evaluate(test, methods, "occworld", batch_size=2, keep_examples=args.pictures)

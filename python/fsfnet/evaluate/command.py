@@ -10,10 +10,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fsfnet.errors import CheckpointError, InputError
 from fsfnet.labels import GRID_SHAPE
+
+if TYPE_CHECKING:
+    from fsfnet.config import FSFNetConfig
 
 
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,8 +28,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         "--method",
         default="copy,bevflow",
         help="comma-separated methods: copy, bevflow, bevflow-cv, bevflow-instances, "
-        "bevflow-poses, or learned ones (fsfnet, vq-mamba, ...) with --checkpoint "
-        "(default: copy,bevflow)",
+        "bevflow-poses, bevflow-instances-poses, or learned ones (fsfnet, vq-mamba, ...) "
+        "with --checkpoint (default: copy,bevflow)",
     )
     parser.add_argument("--checkpoint", default=None, help="FSF-Net checkpoint for learned methods")
     parser.add_argument("--device", default=None, help="torch device for learned methods")
@@ -76,20 +79,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vis", type=int, default=0, metavar="N", help="draw N samples")
 
 
-def checkpoint_data_config(path: str) -> dict[str, Any]:
-    """``history``, ``future`` and ``grid`` of the data config stored in a checkpoint.
-
-    Reads only the checkpoint dict (the model is built once, by :func:`build_methods`).
-    """
+def _checkpoint_config(path: str) -> FSFNetConfig:
+    """The config stored in a checkpoint; reads only the checkpoint dict (the model is built
+    once, by :func:`build_methods`)."""
     from fsfnet.config import FSFNetConfig
     from fsfnet.models import checkpoint as checkpoint_file
 
     payload = checkpoint_file.read(path)
     try:
-        data = FSFNetConfig.from_dict(payload["config"]).data
+        return FSFNetConfig.from_dict(payload["config"])
     except InputError as err:
         raise CheckpointError(f"checkpoint {path} holds an invalid config: {err}") from err
+
+
+def checkpoint_data_config(path: str) -> dict[str, Any]:
+    """``history``, ``future`` and ``grid`` of the data config stored in a checkpoint."""
+    data = _checkpoint_config(path).data
     return {"history": data.history, "future": data.future, "grid": data.grid}
+
+
+def sources_row(args: argparse.Namespace) -> str | None:
+    """The BEV-flow method the checkpoint's FSF-Net reads, for the pictures of where it took
+    each label from; None without a checkpoint."""
+    from fsfnet.evaluate.methods import input_baseline
+
+    if not getattr(args, "checkpoint", None):
+        return None
+    cfg = _checkpoint_config(args.checkpoint)
+    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
 
 
 def data_settings(args: argparse.Namespace) -> tuple[int, int, tuple[int, int, int]]:
@@ -158,6 +175,6 @@ def run(args: argparse.Namespace) -> int:
         if args.vis:
             from fsfnet.viz import draw_examples
 
-            paths = draw_examples(results.examples, args.out)
+            paths = draw_examples(results.examples, args.out, bev_input=sources_row(args))
             print(f"wrote {len(paths)} pictures into {args.out}")
     return 0

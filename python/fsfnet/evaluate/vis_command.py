@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 
 from fsfnet.errors import InputError
-from fsfnet.evaluate.command import add_data_arguments, build_methods, open_data
+from fsfnet.evaluate.command import add_data_arguments, build_methods, open_data, sources_row
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +33,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--start {args.start} is past the {len(data)} samples of the split")
     chosen = [data[i] for i in range(args.start, min(args.start + args.n, len(data)))]
     results = evaluate(chosen, build_methods(args), keep_examples=len(chosen), progress=False)
-    paths = draw_examples(results.examples, args.out, voxels=args.voxels)
+    paths = draw_examples(
+        results.examples, args.out, voxels=args.voxels, bev_input=sources_row(args)
+    )
     for path in paths:
         print(path)
     return 0

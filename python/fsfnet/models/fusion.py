@@ -123,8 +123,8 @@ class FusionConfig:
         # steps of a CPU run can move the U-Net's corrections past it (at 4 they could not)
         # quality_inputs and trust_floor: the fusion on worlds it was not trained on (README)
         # bev_motion "instances": with the ego motion of the past poses, the movers are most
-        # of what the single homography gets wrong at Next-1 (docs/internals.md, the error
-        # budget); the demo trains the paper's "last-pair" beside it with --ablation
+        # of what the single homography gets wrong at Next-1 (benchmarks/bench_headroom.py);
+        # the demo trains the paper's "last-pair" beside it with --ablation
         return cls(
             voxel_dim=4,
             channels=(16, 24, 32, 48, 64),

@@ -1,8 +1,9 @@
 """Low-trust windows of the fusion stage (``train.low_trust_share``): a training window whose
 world is disguised, classes relabelled and the voxels moved up or down, the same every time
 for the window. VQ-Mamba, which never saw such a world, forecasts it wrongly and its tokenizer
-codes it badly, while BEV flow, which reads heights only, stays right: the fusion learns to
-fall back to BEV flow where its trust maps say VQ-Mamba fails.
+codes it badly, while BEV flow, which reads the heights (and, per object, which classes may
+move), forecasts it as it forecasts any world: the fusion learns to fall back to BEV flow
+where its trust maps say VQ-Mamba fails.
 """
 
 from __future__ import annotations
