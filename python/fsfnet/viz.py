@@ -270,7 +270,7 @@ def draw_sources(
     truth = _checked_frames(truth, "truth")
     steps = truth.shape[0]
     colors = np.array([c for _, c in SOURCES])
-    fig, axes = plt.subplots(2, steps, figsize=(2.6 * steps, 6.2), squeeze=False)
+    fig, axes = plt.subplots(2, steps, figsize=(2.6 * steps, 7.0), squeeze=False)
     extent = _extent(truth.shape[1:], voxel_size)
     for k in range(steps):
         sources = source_map(frames[0][k], frames[1][k], frames[2][k])
