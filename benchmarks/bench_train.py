@@ -87,11 +87,12 @@ def demo_table(args: argparse.Namespace) -> None:
                 f"FSF-Net - max({bev}, VQ-Mamba): mIoU {gap('fsfnet', best, 'miou')}; "
                 f"IoU {gap('fsfnet', best, 'iou')}"
             )
-    if "no-vq" in methods:
-        print(
-            f"FSF-Net - no-vq fusion: mIoU {gap('fsfnet', 'no-vq', 'miou')}; "
-            f"IoU {gap('fsfnet', 'no-vq', 'iou')}"
-        )
+    for ablation in ("no-vq", "fsfnet-last-pair", "fsfnet-instances"):  # the demo's --ablation
+        if ablation in methods:
+            print(
+                f"FSF-Net - {ablation} fusion: mIoU {gap('fsfnet', ablation, 'miou')}; "
+                f"IoU {gap('fsfnet', ablation, 'iou')}"
+            )
     predictor = out / "train" / "predictor" / "best.pt"
     if predictor.is_file():
         from fsfnet.demo import predictor_summary
