@@ -336,7 +336,8 @@ def _evaluate(
     windows = OccWindows(data, "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid)
     test = EveryOther(windows)
     device = None if args.device == "auto" else args.device
-    names = METHODS if fusion_input(cfg) in METHODS else (*METHODS, fusion_input(cfg))
+    bev_input = fusion_input(cfg)
+    names = METHODS if bev_input in METHODS else (*METHODS, bev_input)
     methods: list[Method] = [build_method(name, str(checkpoint), device) for name in names]
     for name, variant in (ablations or {}).items():
         methods.append(Renamed(name, build_method("fsfnet", str(variant), device)))
@@ -352,7 +353,7 @@ def _evaluate(
     if args.pictures:
         from fsfnet import viz
 
-        viz.draw_examples(results.examples, out / "pictures", bev_input=fusion_input(cfg))
+        viz.draw_examples(results.examples, out / "pictures", bev_input=bev_input)
     return results
 
 
