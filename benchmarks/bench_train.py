@@ -80,14 +80,20 @@ def demo_table(args: argparse.Namespace) -> None:
         f"IoU {gap('vq-mamba', 'copy', 'iou')}"
     )
     # the paper's; the ones a past-pose model reads (single homography, per object)
-    for bev in ("bevflow", "bevflow-poses", "bevflow-instances-poses"):
+    for bev in (
+        "bevflow",
+        "bevflow-poses",
+        "bevflow-instances-poses",
+        "bevflow-instances-poses-edge",
+    ):
         if bev in methods:
             best = (bev, "vq-mamba")
             print(
                 f"FSF-Net - max({bev}, VQ-Mamba): mIoU {gap('fsfnet', best, 'miou')}; "
                 f"IoU {gap('fsfnet', best, 'iou')}"
             )
-    for ablation in ("no-vq", "fsfnet-last-pair", "fsfnet-instances"):  # the demo's --ablation
+    # the demo's --ablation fusions
+    for ablation in ("no-vq", "fsfnet-last-pair", "fsfnet-instances", "fsfnet-free-edge"):
         if ablation in methods:
             print(
                 f"FSF-Net - {ablation} fusion: mIoU {gap('fsfnet', ablation, 'miou')}; "

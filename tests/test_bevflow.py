@@ -16,6 +16,7 @@ import pytest
 from fsfnet import bevflow
 from fsfnet.errors import InputError
 from fsfnet.geometry import homography_from_motion, yaw_pose
+from fsfnet.labels import MOVABLE_CLASSES
 from fsfnet.testing import drive
 
 FREE = 17
@@ -35,8 +36,8 @@ def height_map_reference(vol: np.ndarray) -> np.ndarray:
     return out
 
 
-def warp_reference(vol: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """cv2.warpPerspective, nearest neighbour, border 17, slice by slice."""
+def warp_reference(vol: np.ndarray, h: np.ndarray, border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
+    """cv2.warpPerspective, nearest neighbour, border 17 (or ``border``), slice by slice."""
     rows, cols, levels = vol.shape
     slices = [
         cv2.warpPerspective(
@@ -44,7 +45,7 @@ def warp_reference(vol: np.ndarray, h: np.ndarray) -> np.ndarray:
             h,
             (cols, rows),
             flags=cv2.INTER_NEAREST,
-            borderMode=cv2.BORDER_CONSTANT,
+            borderMode=border,
             borderValue=FREE,
         )
         for k in range(levels)
@@ -285,6 +286,27 @@ def test_ego_motion_homographies_and_poses_give_the_same_forecast(
     )
 
 
+@pytest.mark.parametrize("motion", ["last-pair", "instances"])
+def test_an_extended_edge_is_opencvs_replicated_border_without_movers(
+    drives: list[tuple[np.ndarray, np.ndarray]], motion: str
+) -> None:
+    frames, truth = drives[1]
+    history, future_h = frames[:4], truth[3:5]
+    h2 = future_h[1] @ future_h[0]
+    free = bevflow.forecast(history, steps=2, ego_motion=future_h, motion=motion)  # type: ignore[arg-type]
+    out = bevflow.forecast(history, steps=2, ego_motion=future_h, motion=motion, edge="extend")  # type: ignore[arg-type]
+    inside = bevflow.warp(np.zeros((200, 200, 1), np.uint8), h2)[..., 0] != FREE
+    assert 0 < (~inside).sum() < inside.sum()  # a band enters the grid
+    # the warp's columns as they were; the band OpenCV's replicated border, movers free
+    np.testing.assert_array_equal(out[1][inside], free[1][inside])
+    replicated = warp_reference(history[-1], h2, cv2.BORDER_REPLICATE)
+    movable = np.isin(replicated, MOVABLE_CLASSES)
+    want = np.where(movable, FREE, replicated)[~inside]
+    differ = (out[1][~inside] != want).any(axis=-1)
+    assert not (differ & ~near_ties(h2, 200, 200)[~inside]).any()
+    assert (want != FREE).any() and (free[1][~inside] == FREE).all()  # "free" leaves it free
+
+
 def test_batch_equals_one_by_one_and_threads_do_not_change_it(
     drives: list[tuple[np.ndarray, np.ndarray]],
 ) -> None:
@@ -398,6 +420,7 @@ POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
         (lambda: bevflow.forecast(HISTORY, steps=-2), "steps"),
         (lambda: bevflow.forecast(HISTORY, motion="magic"), "motion"),  # type: ignore[arg-type]
         (lambda: bevflow.forecast(HISTORY, model="affine"), "model"),  # type: ignore[arg-type]
+        (lambda: bevflow.forecast(HISTORY, edge="wrap"), "edge"),  # type: ignore[arg-type]
         (lambda: bevflow.forecast(HISTORY, steps=2, ego_motion=np.eye(3)[None]), "ego_motion"),
         (
             lambda: bevflow.forecast(HISTORY, steps=1, ego_motion=np.eye(3)[None] * np.nan),

@@ -19,6 +19,7 @@ METHODS = (
     "bevflow-poses",
     "bevflow-instances",
     "bevflow-instances-poses",
+    "bevflow-instances-poses-edge",
     "vq-mamba",
     "fsfnet",
 )
@@ -70,7 +71,7 @@ def test_demo_writes_table_results_and_pictures(
     assert "generating" not in capsys.readouterr().out
 
 
-def test_demo_ablation_reports_the_no_vq_and_single_homography_fusions_beside_fsfnet(
+def test_demo_ablation_reports_the_no_vq_single_homography_and_free_edge_fusions(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "demo"
@@ -80,9 +81,17 @@ def test_demo_ablation_reports_the_no_vq_and_single_homography_fusions_beside_fs
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "FSF-Net w/o VQ-Mamba" in printed and "FSF-Net, single-homography" in printed
-    assert "the better of its inputs BEV-Flow (per object, past poses) and VQ-Mamba" in printed
+    assert "FSF-Net, band left free" in printed
+    reads = "BEV-Flow (per object, past poses, edge extended)"
+    assert f"the better of its inputs {reads} and VQ-Mamba" in printed
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-last-pair"}
+    assert set(results["methods"]) == {*METHODS, "no-vq", "fsfnet-last-pair", "fsfnet-free-edge"}
+    free = torch.load(
+        out / "train" / "fsfnet-free-edge" / "fusion" / "best.pt",
+        map_location="cpu",
+        weights_only=True,
+    )
+    assert free["config"]["fusion"]["bev_edge"] == "free"
     single = torch.load(
         out / "train" / "fsfnet-last-pair" / "fusion" / "best.pt",
         map_location="cpu",
@@ -98,6 +107,7 @@ def test_demo_ablation_reports_the_no_vq_and_single_homography_fusions_beside_fs
     )
     assert main_run["config"]["fusion"]["vq_input"] is True
     assert main_run["config"]["fusion"]["bev_motion"] == "instances"  # the tiny preset's
+    assert main_run["config"]["fusion"]["bev_edge"] == "extend"
     # both fusions start from the same predictor
     predictor = [k for k in main_run["model"] if k.startswith("vq.predictor.")]
     assert all(torch.equal(main_run["model"][k], checkpoint["model"][k]) for k in predictor)

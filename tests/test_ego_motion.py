@@ -17,7 +17,7 @@ from fsfnet.ego_motion import (
     window_homographies,
 )
 from fsfnet.errors import InputError
-from fsfnet.evaluate.methods import build_method, input_baseline
+from fsfnet.evaluate.methods import build_method, display_name, input_baseline
 from fsfnet.geometry import (
     homography_from_motion,
     relative_motions,
@@ -171,8 +171,26 @@ def test_the_margins_are_taken_against_the_bev_flow_the_model_reads() -> None:
     assert input_baseline(past_poses=True, bev_motion="last-pair") == "bevflow-poses"
     assert input_baseline(past_poses=False, bev_motion="instances") == "bevflow-instances"
     assert input_baseline(past_poses=False, bev_motion="last-pair") == "bevflow"
+    assert input_baseline(True, "instances", "extend") == "bevflow-instances-poses-edge"
+    assert input_baseline(False, "last-pair", "extend") == "bevflow-edge"
     tiny = FSFNetConfig.preset("tiny")
-    assert input_baseline(tiny.data.past_poses, tiny.fusion.bev_motion) == "bevflow-instances-poses"
+    reads = input_baseline(tiny.data.past_poses, tiny.fusion.bev_motion, tiny.fusion.bev_edge)
+    assert reads == "bevflow-instances-poses-edge"
+    assert display_name(reads) == "BEV-Flow (per object, past poses, edge extended)"
+    assert display_name("bevflow-edge") == "BEV-Flow (edge extended)"
+
+
+def test_an_edge_baseline_is_its_bev_flow_with_the_band_extended() -> None:
+    batch = _window()
+    history, past = batch["history"], batch["rel_motion"][:, :3]
+    coming = future_motion(past, 4)
+    for name, motion in (("bevflow-instances-poses", "instances"), ("bevflow-poses", "last-pair")):
+        labels = build_method(f"{name}-edge").predict(batch).labels
+        expected = bevflow.forecast(history, 4, motion, coming, edge="extend")  # type: ignore[arg-type]
+        np.testing.assert_array_equal(labels, expected)
+        assert not np.array_equal(labels, build_method(name).predict(batch).labels)
+    with pytest.raises(InputError, match="unknown method 'copy-edge'"):
+        build_method("copy-edge")
 
 
 def _model() -> FSFNet:
@@ -187,8 +205,8 @@ def test_the_model_extrapolates_the_past_motion_it_is_given() -> None:
     history, past = batch["history"], batch["rel_motion"][:, :3]
     coming = future_motion(past, 4)
     bev = model.forecast(history, variant="bevflow", past_motion=past)
-    motion = model.cfg.fusion.bev_motion
-    expected_bev = bevflow.forecast(history, steps=4, motion=motion, ego_motion=coming)
+    motion, edge = model.cfg.fusion.bev_motion, model.cfg.fusion.bev_edge
+    expected_bev = bevflow.forecast(history, 4, motion, coming, edge=edge)  # type: ignore[arg-type]
     np.testing.assert_array_equal(bev, expected_bev)
     frames, _ = model.vq.aligned(torch.from_numpy(history).long(), past)
     expected, _ = align_history(history, 4, window_homographies(past, 4, GRID))

@@ -341,12 +341,14 @@ def test_the_pictures_compare_fsfnet_with_the_bev_flow_its_checkpoint_reads(
 
     layout = {"format": "fsfnet-checkpoint", "version": 1, "stage": "", "step": 0, "epoch": 0}
     checkpoint = tmp_path / "model.pt"
-    for past_poses, motion, row in (
-        (True, "instances", "bevflow-instances-poses"),
-        (True, "last-pair", "bevflow-poses"),
-        (False, "last-pair", "bevflow"),
+    for past_poses, motion, edge, row in (
+        (True, "instances", "extend", "bevflow-instances-poses-edge"),
+        (True, "instances", "free", "bevflow-instances-poses"),
+        (True, "last-pair", "free", "bevflow-poses"),
+        (False, "last-pair", "free", "bevflow"),
     ):
-        config = {"data": {"past_poses": past_poses}, "fusion": {"bev_motion": motion}}
+        fusion = {"bev_motion": motion, "bev_edge": edge}
+        config = {"data": {"past_poses": past_poses}, "fusion": fusion}
         torch.save({**layout, "config": config, "model": {}}, checkpoint)
         assert sources_row(argparse.Namespace(checkpoint=str(checkpoint))) == row
     assert sources_row(argparse.Namespace(checkpoint=None)) is None

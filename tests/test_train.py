@@ -380,8 +380,8 @@ def test_fusion_stage_inputs_are_the_two_coarse_forecasts(trained: Path, dataset
         with torch.no_grad():
             expected = model.vq_forecast(batch["history"].long())
         assert torch.equal(inputs["vq_probs"], expected)  # the model's own decoding
-        motion = model.cfg.fusion.bev_motion  # the preset's
-        bev = bevflow.forecast(batch["history"].numpy(), steps=4, motion=motion)
+        motion, edge = model.cfg.fusion.bev_motion, model.cfg.fusion.bev_edge  # the preset's
+        bev = bevflow.forecast(batch["history"].numpy(), 4, motion, edge=edge)  # type: ignore[arg-type]
         np.testing.assert_array_equal(inputs["bev_labels"].numpy(), bev)
         assert torch.equal(inputs["target"], batch["future"].long())
     assert not any(p.requires_grad for p in model.tokenizer.parameters())

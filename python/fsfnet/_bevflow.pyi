@@ -72,6 +72,7 @@ def forecast(
     seed: int = 0,
     threads: int | None = None,
     model: str = "homography",
+    edge: str = "free",  # or "extend"
 ) -> NDArray[np.uint8]:
     """``(steps, X, Y, Z)`` (or ``(B, steps, X, Y, Z)``) forecast of a ``(B?, T, X, Y, Z)`` history.
 

@@ -55,6 +55,7 @@ if _cap and _cap.lower() not in ("baseline", "avx2", "avx512"):
 
 Motion = Literal["last-pair", "constant-velocity", "instances"]
 Model = Literal["homography", "rigid"]
+Edge = Literal["free", "extend"]
 
 
 def _array(value: ArrayLike) -> np.ndarray:
@@ -223,6 +224,7 @@ def forecast(
     seed: int = 0,
     threads: int | None = None,
     model: Model = "homography",
+    edge: Edge = "free",
 ) -> np.ndarray:
     """The coarse BEV-flow forecast: the last history frame warped by ``H^k``, k = 1..steps.
 
@@ -256,6 +258,11 @@ def forecast(
         threads: rayon threads for the batch (None: all cores, or ``RAYON_NUM_THREADS``); 1
             runs it on the calling thread, as it always runs a single sequence.
         model: the estimated motion model, see :func:`estimate_homography`.
+        edge: what the columns entering the grid from outside hold, which no history frame
+            saw: ``"free"`` (FSF-Net) or ``"extend"``, the scene going on past the edge: each
+            takes the static voxels of the source column nearest to where it came from (the
+            source cell clamped to the grid, ``cv2.BORDER_REPLICATE``), the voxels of movable
+            classes there free.
 
     Returns:
         uint8 ``(steps, X, Y, Z)``, or ``(B, steps, X, Y, Z)`` for a batch.
@@ -274,4 +281,5 @@ def forecast(
         seed=seed,
         threads=threads,
         model=model,
+        edge=edge,
     )

@@ -28,6 +28,7 @@ METHODS = (
     "bevflow-poses",
     "bevflow-instances",
     "bevflow-instances-poses",
+    "bevflow-instances-poses-edge",
     "vq-mamba",
     "fsfnet",
 )
@@ -76,9 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ablation",
         action="store_true",
         help="also train, each for as long as the main fusion and after it, the no-vq fusion "
-        "(VQ-Mamba's input held constant) and the fusion on the other motion model of its "
-        "BEV-flow input (fsfnet-last-pair, the paper's single homography, beside the tiny "
-        "preset's per-object flow), and report both beside FSF-Net (adds their time)",
+        "(VQ-Mamba's input held constant) and the fusions on the other motion model and the "
+        "other edge of its BEV-flow input (fsfnet-last-pair, the paper's single homography, "
+        "beside the tiny preset's per-object flow; fsfnet-free-edge, the paper's band left "
+        "free, beside its extended one), and report them beside FSF-Net (adds their time)",
     )
     parser.add_argument(
         "--overwrite",
@@ -169,18 +171,25 @@ def run(args: argparse.Namespace) -> int:
 
 def ablation_fusions(cfg: FSFNetConfig) -> dict[str, dict[str, Any]]:
     """The fusions ``--ablation`` trains beside FSF-Net: name -> changes to the fusion config.
-    ``no-vq`` is the U-Net on BEV flow alone; the other is FSF-Net on the other motion model
-    of its BEV-flow input (``fsfnet-last-pair``, the paper's single homography, for the tiny
-    preset's per-object flow; ``fsfnet-instances`` for a single-homography model)."""
-    other = "last-pair" if cfg.fusion.bev_motion == "instances" else "instances"
-    return {"no-vq": {"vq_input": False}, f"fsfnet-{other}": {"bev_motion": other}}
+    ``no-vq`` is the U-Net on BEV flow alone; the others are FSF-Net on the other motion
+    model of its BEV-flow input (``fsfnet-last-pair``, the paper's single homography, for the
+    tiny preset's per-object flow; ``fsfnet-instances`` for a single-homography model) and on
+    its other edge (``fsfnet-free-edge``, the paper's band left free, for the tiny preset's
+    extended one; ``fsfnet-extend-edge`` for a model whose band is free)."""
+    motion = "last-pair" if cfg.fusion.bev_motion == "instances" else "instances"
+    edge = "free" if cfg.fusion.bev_edge == "extend" else "extend"
+    return {
+        "no-vq": {"vq_input": False},
+        f"fsfnet-{motion}": {"bev_motion": motion},
+        f"fsfnet-{edge}-edge": {"bev_edge": edge},
+    }
 
 
 def fusion_input(cfg: FSFNetConfig) -> str:
     """The baseline row that is the BEV-flow forecast FSF-Net of ``cfg`` reads."""
     from fsfnet.evaluate.methods import input_baseline
 
-    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
+    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion, cfg.fusion.bev_edge)
 
 
 def _check_earlier_run(out: Path, overwrite: bool, ablation_names: tuple[str, ...]) -> None:

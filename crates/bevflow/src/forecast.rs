@@ -14,7 +14,7 @@ use crate::grid::{check_labels, Grid};
 use crate::heightmap::{height_map_checked, height_map_unchecked};
 use crate::homography::{check_finite, inverse_unscaled, Homography};
 use crate::instances::{background, movers, paste_movers, ObjectParams};
-use crate::warp::warp_frame;
+use crate::warp::{extend_edge, warp_frame, Edge};
 
 /// Where the motion of the forecast comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,6 +36,8 @@ pub struct ForecastParams {
     pub estimate: EstimateParams,
     /// Limits of the per-object motion of [`Motion::Instances`].
     pub objects: ObjectParams,
+    /// What the columns entering the grid from outside hold.
+    pub edge: Edge,
     /// Spread a batch over the current rayon pool; `false`: one sequence after the other on
     /// the calling thread (what one thread means, without handing the work to a pool thread
     /// whose caches are cold). A single sequence always runs on the calling thread.
@@ -49,6 +51,7 @@ impl Default for ForecastParams {
             motion: Motion::LastPair,
             estimate: EstimateParams::default(),
             objects: ObjectParams::default(),
+            edge: Edge::Free,
             parallel: true,
         }
     }
@@ -393,6 +396,9 @@ impl<'a> Forecast<'a> {
                 None => {
                     for (frame, inv) in frames_out {
                         warp_frame(last, grid, inv, frame);
+                        if params.edge == Edge::Extend {
+                            extend_edge(last, grid, inv, frame);
+                        }
                     }
                 }
                 Some(pair) => {
@@ -405,6 +411,9 @@ impl<'a> Forecast<'a> {
                     let scene = background(prev, last, grid, &pair, &ids, &movers);
                     for (k, (frame, inv)) in frames_out.enumerate() {
                         warp_frame(&scene, grid, inv, frame);
+                        if params.edge == Edge::Extend {
+                            extend_edge(&scene, grid, inv, frame);
+                        }
                         paste_movers(last, grid, &ids, &movers, &per_step[k], k + 1, frame);
                     }
                 }
@@ -670,6 +679,36 @@ mod tests {
             for y in 4..g.y {
                 let i = (x * g.y + y) * g.z;
                 assert_eq!(second[i..i + g.z], expected[i..i + g.z]);
+            }
+        }
+    }
+
+    #[test]
+    fn an_extended_edge_continues_the_border_columns() {
+        let g = grid();
+        let history: Vec<u8> = frame(0);
+        let shift = Homography::new(1.0, 0.0, 2.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
+        let ego = EgoMotion::shared(vec![shift, shift]);
+        for motion in [Motion::LastPair, Motion::Instances] {
+            let (params, frames) = match motion {
+                Motion::Instances => (Motion::Instances, [&history[..], &history].concat()),
+                _ => (Motion::LastPair, history.clone()),
+            };
+            let p = ForecastParams {
+                steps: 2,
+                motion: params,
+                edge: Edge::Extend,
+                ..ForecastParams::default()
+            };
+            let t = frames.len() / g.voxels();
+            let out = forecast(&frames, HistoryShape::single(t, g), &p, Some(&ego)).unwrap();
+            let second = &out[g.voxels()..];
+            for x in 0..g.x {
+                let border = &history[x * g.y * g.z..(x * g.y + 1) * g.z];
+                for y in 0..4 {
+                    let i = (x * g.y + y) * g.z;
+                    assert_eq!(second[i..i + g.z], *border, "{motion:?} cell ({x}, {y})");
+                }
             }
         }
     }

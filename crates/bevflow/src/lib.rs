@@ -49,7 +49,7 @@ pub use grid::Grid;
 pub use heightmap::height_maps;
 pub use homography::Homography;
 pub use ransac::{find_homography, Fit, RansacParams};
-pub use warp::{flow, warp};
+pub use warp::{flow, warp, Edge};
 
 /// Label of a free voxel.
 pub const FREE: u8 = 17;

@@ -2,7 +2,8 @@
 
 use rayon::prelude::*;
 
-use crate::error::Result;
+use crate::components::is_movable;
+use crate::error::{InputError, Result};
 use crate::grid::{frame_count, Grid};
 use crate::homography::{apply, inverse_unscaled, Homography};
 use crate::simd::vectorized;
@@ -133,6 +134,70 @@ fn warp_any(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
     }
 }
 
+/// What a forecast puts in the columns that enter the grid from outside, which no history
+/// frame saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Edge {
+    /// Free, as the warp leaves them (FSF-Net).
+    #[default]
+    Free,
+    /// The scene goes on past the edge: such a column takes the static voxels of the source
+    /// column nearest to where it came from (the source cell clamped to the grid, OpenCV's
+    /// `BORDER_REPLICATE`); the voxels of movable classes there become free, so that an object
+    /// at the edge is not drawn out across the band.
+    Extend,
+}
+
+impl Edge {
+    /// The edge named `name` as the Python API names it: `"free"` or `"extend"`.
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "free" => Ok(Edge::Free),
+            "extend" => Ok(Edge::Extend),
+            other => Err(InputError::new(
+                "edge",
+                format!("expected \"free\" or \"extend\", got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// After [`warp_frame`] of `vol` by `inv` into `out`: the columns whose source lies outside
+/// the grid take the static voxels of the nearest source column ([`Edge::Extend`]). A column
+/// with no finite source (sent to infinity) stays free.
+pub fn extend_edge(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
+    let z = grid.z;
+    for (v, row) in out.chunks_exact_mut(grid.y * z).enumerate() {
+        let start = row_start(inv, v);
+        for (u, column) in row.chunks_exact_mut(z).enumerate() {
+            if let Some(i) = edge_source(inv, start, u, grid) {
+                let source = &vol[i * z..(i + 1) * z];
+                for (o, &label) in column.iter_mut().zip(source) {
+                    *o = if is_movable(label) { FREE } else { label };
+                }
+            }
+        }
+    }
+}
+
+/// The grid cell nearest to the source of output cell `(u, v)` (`start` = [`row_start`]),
+/// when that source lies outside the grid; `None` inside (the warp filled the cell) or
+/// without a finite source. OpenCV's arithmetic, as [`source_index`].
+#[inline(always)]
+fn edge_source(inv: &Homography, start: [f64; 3], u: usize, grid: Grid) -> Option<usize> {
+    let uf = u as f64;
+    let w = start[2] + inv[(2, 0)] * uf;
+    let scale = if w != 0.0 { 1.0 / w } else { 0.0 };
+    let x = ((start[0] + inv[(0, 0)] * uf) * scale).round_ties_even();
+    let y = ((start[1] + inv[(1, 0)] * uf) * scale).round_ties_even();
+    let (max_u, max_v) = (grid.y as f64 - 1.0, grid.x as f64 - 1.0);
+    let inside = (0.0..=max_u).contains(&x) && (0.0..=max_v).contains(&y);
+    if inside || !x.is_finite() || !y.is_finite() {
+        return None;
+    }
+    Some(y.clamp(0.0, max_v) as usize * grid.y + x.clamp(0.0, max_u) as usize)
+}
+
 /// Warps every frame of `(N, X, Y, Z)` labels by `h`, frames in parallel.
 pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
     frame_count("vol", vols, grid)?;
@@ -211,6 +276,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn extended_edge_repeats_the_static_border_columns() {
+        let grid = Grid::new("vol", 4, 5, 2).unwrap();
+        let vol = ramp(grid);
+        // u (axis 1) += 2, v (axis 0) += 1: rows x < 1 and columns y < 2 enter from outside
+        let h = Homography::new(1.0, 0.0, 2.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0);
+        let inv = h.try_inverse().unwrap();
+        let mut out = warp(&vol, grid, &h).unwrap();
+        extend_edge(&vol, grid, &inv, &mut out);
+        for x in 0..grid.x {
+            for y in 0..grid.y {
+                let (sx, sy) = ((x.max(1) - 1), (y.max(2) - 2));
+                for k in 0..grid.z {
+                    let source = vol[(sx * grid.y + sy) * grid.z + k];
+                    let want = if x >= 1 && y >= 2 || !is_movable(source) {
+                        source
+                    } else {
+                        FREE
+                    };
+                    assert_eq!(
+                        out[(x * grid.y + y) * grid.z + k],
+                        want,
+                        "cell ({x}, {y}, {k})"
+                    );
+                }
+            }
+        }
+        assert_eq!(Edge::parse("extend").unwrap(), Edge::Extend);
+        assert_eq!(Edge::parse("replicate").unwrap_err().argument, "edge");
     }
 
     #[test]

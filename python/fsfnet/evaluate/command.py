@@ -28,7 +28,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
         "--method",
         default="copy,bevflow",
         help="comma-separated methods: copy, bevflow, bevflow-cv, bevflow-instances, "
-        "bevflow-poses, bevflow-instances-poses, or learned ones (fsfnet, vq-mamba, ...) "
+        "bevflow-poses, bevflow-instances-poses (each BEV flow also with -edge: the band "
+        "entering the grid extended from its edge), or learned ones (fsfnet, vq-mamba, ...) "
         "with --checkpoint (default: copy,bevflow)",
     )
     parser.add_argument("--checkpoint", default=None, help="FSF-Net checkpoint for learned methods")
@@ -106,7 +107,7 @@ def sources_row(args: argparse.Namespace) -> str | None:
     if not getattr(args, "checkpoint", None):
         return None
     cfg = _checkpoint_config(args.checkpoint)
-    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
+    return input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion, cfg.fusion.bev_edge)
 
 
 def data_settings(args: argparse.Namespace) -> tuple[int, int, tuple[int, int, int]]:

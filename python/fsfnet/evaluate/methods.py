@@ -3,8 +3,9 @@
 A method takes a batch (the sample dict of docs/contracts.md, stacked along a batch axis,
 as numpy arrays) and returns a :class:`Prediction`. ``build_method`` makes them by name:
 ``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances``, ``bevflow-poses``,
-``bevflow-instances-poses`` and the learned ones from a checkpoint (:class:`ModelMethod`,
-over ``FSFNet.forecast``).
+``bevflow-instances-poses``, each BEV flow also with ``-edge`` (the band entering the grid
+extended from its edge, ``bevflow.forecast``'s ``edge="extend"``), and the learned ones from a
+checkpoint (:class:`ModelMethod`, over ``FSFNet.forecast``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,9 @@ BASELINES: tuple[str, ...] = (
     "bevflow-instances",
     "bevflow-poses",
     "bevflow-instances-poses",
+    "bevflow-instances-poses-edge",
 )
+EDGE_SUFFIX = "-edge"  # any BEV-flow baseline with the band extended from the grid's edge
 DISPLAY_NAMES: dict[str, str] = {
     "copy": "Copy-Paste",
     "bevflow": "BEV-Flow",
@@ -42,6 +45,8 @@ DISPLAY_NAMES: dict[str, str] = {
     "no-vq": "FSF-Net w/o VQ-Mamba",
     "fsfnet-instances": "FSF-Net, per-object BEV flow",
     "fsfnet-last-pair": "FSF-Net, single-homography BEV flow",
+    "fsfnet-free-edge": "FSF-Net, band left free",
+    "fsfnet-extend-edge": "FSF-Net, band extended",
     "constant-velocity": "Constant velocity",
     "constant-acceleration": "Constant acceleration",
 }
@@ -105,6 +110,7 @@ class BEVFlow:
     (``rel_motion[:, H-1:]``) to the engine, as the peers that use future poses do;
     ``past_poses=True`` the future motion :func:`fsfnet.ego_motion.future_motion`
     extrapolates from the past ego poses (``rel_motion[:, :H-1]``), which a vehicle knows.
+    ``edge`` is the engine's: what the band entering the grid holds.
     """
 
     def __init__(
@@ -113,18 +119,20 @@ class BEVFlow:
         motion: str | None = None,
         ego_motion: bool = False,
         past_poses: bool = False,
+        edge: str = "free",
     ) -> None:
         self.name = name
         self.motion = motion
         self.ego_motion = ego_motion
         self.past_poses = past_poses
+        self.edge = edge
 
     def predict(self, batch: dict[str, Any]) -> Prediction:
         from fsfnet import bevflow
 
         history = history_of(batch)
         steps = future_steps(batch)
-        kwargs: dict[str, Any] = {}
+        kwargs: dict[str, Any] = {"edge": self.edge}
         if self.motion is not None:
             kwargs["motion"] = self.motion
         if self.ego_motion:
@@ -195,10 +203,16 @@ def build_method(
 
     ``copy``, ``bevflow``, ``bevflow-cv``, ``bevflow-instances`` (movers carried by their
     own motion), ``bevflow-poses`` (the ego motion from the past poses) and
-    ``bevflow-instances-poses`` (both) need nothing; any
-    other name (``fsfnet``, ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net
+    ``bevflow-instances-poses`` (both) need nothing, nor does any of these BEV flows named
+    with ``-edge`` (the band entering the grid extended from its edge); any other name
+    (``fsfnet``, ``vq-mamba``, ``no-fusion``...) is a learned method of the FSF-Net
     ``checkpoint``.
     """
+    base = name.removesuffix(EDGE_SUFFIX)
+    if base != name and base.startswith("bevflow") and base in BASELINES:
+        method = build_method(base, ego_motion=ego_motion)
+        assert isinstance(method, BEVFlow)
+        return BEVFlow(name, method.motion, method.ego_motion, method.past_poses, edge="extend")
     if name == "copy":
         return CopyLast()
     if name == "bevflow":
@@ -227,16 +241,25 @@ def build_method(
     return ModelMethod(FSFNet.load(checkpoint, device), name, ego_motion=ego_motion)
 
 
-def input_baseline(past_poses: bool, bev_motion: str) -> str:
+def input_baseline(past_poses: bool, bev_motion: str, bev_edge: str = "free") -> str:
     """The baseline that is FSF-Net's BEV-flow input with no learning, for a model with
-    ``data.past_poses`` and ``fusion.bev_motion``: the row its margins are taken against."""
+    ``data.past_poses``, ``fusion.bev_motion`` and ``fusion.bev_edge``: the row its margins
+    are taken against."""
     if past_poses:  # the known ego motion replaces the estimated one, whatever estimates it
-        return "bevflow-instances-poses" if bev_motion == "instances" else "bevflow-poses"
-    return {"instances": "bevflow-instances", "constant-velocity": "bevflow-cv"}.get(
-        bev_motion, "bevflow"
-    )
+        name = "bevflow-instances-poses" if bev_motion == "instances" else "bevflow-poses"
+    else:
+        name = {"instances": "bevflow-instances", "constant-velocity": "bevflow-cv"}.get(
+            bev_motion, "bevflow"
+        )
+    return name + EDGE_SUFFIX if bev_edge == "extend" else name
 
 
 def display_name(name: str) -> str:
     """The paper's name of a method (``copy`` -> ``Copy-Paste``)."""
+    base = name.removesuffix(EDGE_SUFFIX)
+    if base != name and base.startswith("bevflow") and base in DISPLAY_NAMES:
+        shown = DISPLAY_NAMES[base]
+        return (
+            f"{shown[:-1]}, edge extended)" if shown.endswith(")") else f"{shown} (edge extended)"
+        )
     return DISPLAY_NAMES.get(name, name)

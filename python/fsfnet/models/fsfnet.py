@@ -154,7 +154,10 @@ class FSFNet(nn.Module):
             ego_motion = future_motion(past_motion, self.cfg.data.future)
         kwargs: dict[str, Any] = {} if ego_motion is None else {"ego_motion": ego_motion}
         motion = cast(bevflow.Motion, self.cfg.fusion.bev_motion)  # checked by FusionConfig
-        labels = bevflow.forecast(history, steps=self.cfg.data.future, motion=motion, **kwargs)
+        edge = cast(bevflow.Edge, self.cfg.fusion.bev_edge)
+        labels = bevflow.forecast(
+            history, steps=self.cfg.data.future, motion=motion, edge=edge, **kwargs
+        )
         return np.asarray(labels, dtype=np.uint8)
 
     # ------------------------------------------------------------------ inference
@@ -263,11 +266,7 @@ class FSFNet(nn.Module):
             if variant == "no-fusion":
                 vq = probs.argmax(dim=2)
                 return _to_labels(torch.where(bev_labels != FREE, bev_labels, vq)), None
-            band_fill = None
-            if self.cfg.fusion.trust_floor > 0:
-                # the last frame's own columns: what its ego-aligned warp holds in the band
-                # entering the grid, the only place the fusion reads band_fill
-                band_fill = frames[:, -1:].long().expand_as(bev_labels)  # (B, F, X, Y, Z)
+            band_fill = self.untrusted_band_fill(frames, bev_labels)
             fused, _ = self.fusion(bev_labels, probs, quality=quality, band_fill=band_fill)
             if history_traj is not None:
                 past = torch.from_numpy(history_traj).to(device)
@@ -275,6 +274,18 @@ class FSFNet(nn.Module):
             return _to_labels(fused.logits.argmax(dim=2)), traj
         finally:
             self.train(was_training)
+
+    def untrusted_band_fill(self, history: Tensor, bev_labels: Tensor) -> Tensor | None:
+        """The labels (B, F, X, Y, Z) the fusion puts in the band entering the grid of a
+        window it does not trust (``fusion.trust_floor``), from the ``history`` (B, H, X, Y, Z)
+        and the BEV-flow input ``bev_labels`` (B, F, X, Y, Z): the input's own guess where it
+        extends the edge, else the last frame's own columns (what its ego-aligned warp holds
+        there); None without a floor."""
+        if self.cfg.fusion.trust_floor <= 0:
+            return None
+        if self.cfg.fusion.bev_edge == "extend":
+            return bev_labels
+        return history[:, -1:].long().expand_as(bev_labels)
 
     def _past_motion(self, past_motion: Any, batch: int, single: bool) -> np.ndarray | None:
         """Validate ``past_motion``; return float64 (B, H - 1, 4, 4) or None."""

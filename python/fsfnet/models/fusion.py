@@ -80,6 +80,10 @@ class FusionConfig:
     # "last-pair" is the paper's single homography; "instances" also carries every moving
     # object of a movable class by its own motion; "constant-velocity" the robust ego model.
     bev_motion: str = "last-pair"
+    # What the BEV-flow input holds in the band entering the grid (``bevflow.forecast``'s
+    # ``edge``): "free" (the paper: a warp knows nothing there) or "extend" (beyond the
+    # paper: the static voxels of the nearest edge column, the scene taken to go on).
+    bev_edge: str = "free"
     # Beyond the paper, with quality_inputs: a window whose covered columns (over all its
     # future frames) the tokenizer reconstructs worse than this on average (trust map 1, the
     # share of a column's voxels coded and decoded right) is a world VQ-Mamba cannot code, so
@@ -108,6 +112,8 @@ class FusionConfig:
                 )
             if not self.quality_inputs:
                 raise InputError("fusion.trust_floor_margin needs fusion.quality_inputs")
+        if self.bev_edge not in BEV_EDGES:
+            raise InputError(f"fusion.bev_edge must be one of {BEV_EDGES}, got {self.bev_edge!r}")
         if self.bev_motion not in BEV_MOTIONS:
             raise InputError(
                 f"fusion.bev_motion must be one of {BEV_MOTIONS}, got {self.bev_motion!r}"
@@ -131,6 +137,7 @@ class FusionConfig:
             skip_scale=1.0,
             lovasz_voxels=32_768,
             bev_motion="instances",
+            bev_edge="extend",
             quality_inputs=True,
             # the floor the demo's training world calibrates to (its lowest window 0.896 less
             # the margin), the value a model built without training starts with
@@ -150,6 +157,7 @@ def window_reconstruction(quality: Tensor) -> tuple[Tensor, Tensor]:
 
 
 BEV_MOTIONS = ("last-pair", "constant-velocity", "instances")
+BEV_EDGES = ("free", "extend")
 QUALITY_MAPS = 2  # trust maps per future frame: BEV-flow coverage, tokenizer reconstruction
 UNTRUSTED_LOGIT = 30.0  # the BEV label's logit where the fusion keeps BEV flow (trust_floor)
 

@@ -552,9 +552,9 @@ class FusionStage(Stage):
         l2: list[np.ndarray] = []  # per window: the head's L2, its extrapolation's
         for batch in batches:
             inputs = self._inputs(batch, low_trust=False)
-            if self.fusion.cfg.trust_floor > 0:  # as FSFNet.forecast fills an untrusted band
-                history = _labels(batch, "history", self.device)
-                inputs["band_fill"] = history[:, -1:].expand_as(inputs["bev_labels"])
+            history = _labels(batch, "history", self.device)
+            # the band of a window below the trust floor, as FSFNet.forecast fills it
+            inputs["band_fill"] = self.model.untrusted_band_fill(history, inputs["bev_labels"])
             (fused, traj), loss = module(**inputs)
             losses.append(float(loss["loss"]))
             target_traj = inputs["target_traj"]

@@ -18,6 +18,7 @@ use crate::forecast::{EgoMotion, Forecast, ForecastParams, HistoryShape, Motion,
 use crate::homography::{self, Homography};
 use crate::ransac::{find_homography as ransac_core, points, RansacParams};
 use crate::threads::check_threads;
+use crate::warp::Edge;
 use crate::Grid;
 
 mod fusion;
@@ -325,8 +326,8 @@ fn estimate_homography<'py>(
 /// The coarse forecast `(steps, X, Y, Z)` of a history `(T, X, Y, Z)`, or `(B, steps, ...)`.
 #[pyfunction]
 #[pyo3(
-    signature = (history, steps=Scalar::Is(4), motion=Scalar::Is("last-pair".into()), ego_motion=None, ransac_threshold=Scalar::Is(1.0), seed=Scalar::Is(0), threads=Scalar::Is(None), model=Scalar::Is("homography".into())),
-    text_signature = "(history, steps=4, motion='last-pair', ego_motion=None, ransac_threshold=1.0, seed=0, threads=None, model='homography')"
+    signature = (history, steps=Scalar::Is(4), motion=Scalar::Is("last-pair".into()), ego_motion=None, ransac_threshold=Scalar::Is(1.0), seed=Scalar::Is(0), threads=Scalar::Is(None), model=Scalar::Is("homography".into()), edge=Scalar::Is("free".into())),
+    text_signature = "(history, steps=4, motion='last-pair', ego_motion=None, ransac_threshold=1.0, seed=0, threads=None, model='homography', edge='free')"
 )]
 #[allow(clippy::too_many_arguments)]
 fn forecast<'py>(
@@ -339,6 +340,7 @@ fn forecast<'py>(
     seed: Scalar<u64>,
     threads: Scalar<Option<usize>>,
     model: Scalar<String>,
+    edge: Scalar<String>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     const HISTORY: &str = "a uint8 label array of shape (T, X, Y, Z) or (B, T, X, Y, Z)";
     const EGO: &str = "a float64 array of shape (steps, 3, 3) or (B, steps, 3, 3)";
@@ -354,6 +356,7 @@ fn forecast<'py>(
         motion: Motion::parse(&motion.get("motion", "a string")?)?,
         estimate: estimate_params(ransac_threshold, seed, model)?,
         objects: Default::default(),
+        edge: Edge::parse(&edge.get("edge", "a string")?)?,
         // one thread: the calling one (a one-thread pool would only move the work to a core
         // whose caches do not hold the input)
         parallel: threads != Some(1),
