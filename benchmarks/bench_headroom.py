@@ -9,9 +9,10 @@ the demo's checkpoint it adds VQ-Mamba, FSF-Net and an oracle of the two inputs 
 takes VQ-Mamba's label where that is right, else BEV flow's: the best a per-voxel gate could
 do) and the decoded true future codes (the best a code predictor could do with this
 tokenizer), every score split into the band entering the grid and the rest (as
-``bench_unseen.py``), and, in the columns BEV flow saw, who is right where the two inputs
-disagree, by VQ-Mamba's confidence: where BEV flow is right more often at every confidence,
-VQ-Mamba carries nothing there a gate could use.
+``bench_unseen.py``), and, in the columns BEV flow saw and in the band, who is right where
+the two inputs disagree, by VQ-Mamba's confidence: where BEV flow is right more often at every
+confidence, VQ-Mamba carries nothing there a gate could use. A model whose BEV flow extends
+the band from the grid's edge (``fusion.bev_edge``) is scored against that input as well.
 
     python benchmarks/bench_headroom.py --demo fsfnet-demo        # after `fsfnet demo`
 """
@@ -85,39 +86,45 @@ def _inputs(model: FSFNet, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarra
     return bev, probs[0].numpy(), covered
 
 
-def disagreements(model: FSFNet, windows: Any) -> str:
-    """In covered columns, where VQ-Mamba's label differs from the BEV input's: how often each
-    (and FSF-Net) is right, per horizon and VQ-Mamba confidence bin."""
+def disagreements(model: FSFNet, windows: Any) -> dict[str, str]:
+    """Where VQ-Mamba's label differs from the BEV input's, in the columns the warp saw and in
+    the band entering the grid: how often each (and FSF-Net) is right, per horizon and
+    VQ-Mamba confidence bin; a markdown table per part."""
     bins = len(CONFIDENCE_BINS) - 1
-    counts = np.zeros((model.cfg.data.future, bins, 4))  # voxels, VQ right, BEV right, FSF right
+    # part (covered, band) x horizon x bin x (voxels, VQ right, BEV right, FSF right)
+    counts = np.zeros((2, model.cfg.data.future, bins, 4))
     for index in range(0, len(windows), 2):
         batch = {k: v[None] for k, v in windows[index].items() if isinstance(v, np.ndarray)}
         bev, probs, covered = _inputs(model, batch)
         past = past_ego_motion(batch, model.cfg.data.history) if model.cfg.data.past_poses else None
         fused = model.forecast(batch["history"][0], past_motion=None if past is None else past[0])
         vq, confidence, future = probs.argmax(1), probs.max(1), batch["future"][0]
-        differ = covered[..., None] & (vq != bev)  # (F, X, Y, Z)
         which = np.clip(np.digitize(confidence, CONFIDENCE_BINS) - 1, 0, bins - 1)
-        for h in range(counts.shape[0]):
-            at = differ[h]
+        for part, seen in enumerate((covered, ~covered)):
+            differ = seen[..., None] & (vq != bev)  # (F, X, Y, Z)
+            for h in range(counts.shape[1]):
+                for b in range(bins):
+                    pick = differ[h] & (which[h] == b)
+                    right = [(x[h][pick] == future[h][pick]).sum() for x in (vq, bev, fused)]
+                    counts[part, h, b] += [pick.sum(), *right]
+    tables = {}
+    for part, name in enumerate(("covered", "band")):
+        lines = [
+            "| Next | VQ-Mamba confidence | voxels | VQ-Mamba right | BEV flow right | "
+            "FSF-Net right |",
+            "|---|---|---|---|---|---|",
+        ]
+        for h in range(counts.shape[1]):
             for b in range(bins):
-                pick = at & (which[h] == b)
-                right = [(x[h][pick] == future[h][pick]).sum() for x in (vq, bev, fused)]
-                counts[h, b] += [pick.sum(), *right]
-    lines = [
-        "| Next | VQ-Mamba confidence | voxels | VQ-Mamba right | BEV flow right | FSF-Net right |",
-        "|---|---|---|---|---|---|",
-    ]
-    for h in range(counts.shape[0]):
-        for b in range(bins):
-            n, vq_right, bev_right, fsf_right = counts[h, b]
-            if n:
-                span = f"{CONFIDENCE_BINS[b]:.1f}-{CONFIDENCE_BINS[b + 1]:.1f}"
-                lines.append(
-                    f"| {h + 1} | {span} | {int(n)} | {vq_right / n:.1%} | {bev_right / n:.1%} "
-                    f"| {fsf_right / n:.1%} |"
-                )
-    return "\n".join(lines)
+                n, vq_right, bev_right, fsf_right = counts[part, h, b]
+                if n:
+                    span = f"{CONFIDENCE_BINS[b]:.1f}-{CONFIDENCE_BINS[b + 1]:.1f}"
+                    lines.append(
+                        f"| {h + 1} | {span} | {int(n)} | {vq_right / n:.1%} | "
+                        f"{bev_right / n:.1%} | {fsf_right / n:.1%} |"
+                    )
+        tables[name] = "\n".join(lines)
+    return tables
 
 
 def main() -> None:
@@ -131,23 +138,33 @@ def main() -> None:
     windows = OccWindows(
         args.demo / "data", "test", cfg.data.history, cfg.data.future, grid=cfg.data.grid
     )
+    reads = input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion, cfg.fusion.bev_edge)
     methods: list[Method] = [
         build_method("bevflow-poses"),
         BEVFlow("bevflow-true-motion", ego_motion=True),
         build_method("bevflow-instances-poses"),
         BEVFlow("bevflow-instances-true-motion", motion="instances", ego_motion=True),
+    ]
+    if reads not in ("bevflow-poses", "bevflow-instances-poses"):  # the model's own input
+        given = build_method(reads)
+        assert isinstance(given, BEVFlow)
+        true_motion = BEVFlow(f"{reads} on the true motion", given.motion, True, edge=given.edge)
+        methods += [given, true_motion]
+    methods += [
         build_method("vq-mamba", str(checkpoint), "cpu"),
         build_method("fsfnet", str(checkpoint), "cpu"),
         InputOracle(model),
         TokenizerCeiling(model),
     ]
     started = time.perf_counter()
-    tables = score(windows, methods)
-    reads = input_baseline(cfg.data.past_poses, cfg.fusion.bev_motion)
+    scores = score(windows, methods)
     print(f"{(len(windows) + 1) // 2} test windows of {args.demo}, FSF-Net reads {reads}\n")
-    print(markdown(tables, horizons=(1, 4)))
+    print(markdown(scores, horizons=(1, 4)))
+    tables = disagreements(model, windows)
     print("\nIn the columns BEV flow saw, where VQ-Mamba's label differs from the BEV input's:\n")
-    print(disagreements(model, windows))
+    print(tables["covered"])
+    print("\nThe same in the band entering the grid (BEV flow's guess there: its edge):\n")
+    print(tables["band"])
     print(f"\n({time.perf_counter() - started:.0f} s)")
 
 

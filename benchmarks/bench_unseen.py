@@ -6,11 +6,12 @@ and builds a street world by hand (``fsfnet.testing.street_sequences``: no gener
 noise, other layout and speeds), evaluates the
 baselines and the learned methods of a checkpoint on them and on the demo's own test scenes,
 and splits each score into the band entering the grid (columns the BEV-flow warp of the
-last frame did not see: it forecasts free space there) and the rest. Nothing here picks a
+last frame did not see: it forecasts free space there, or with its edge extended the edge
+columns' static voxels) and the rest. Nothing here picks a
 checkpoint: the worlds are kept out of training and selection.
 
-    python benchmarks/bench_unseen.py --demo fsfnet-demo            # after `fsfnet demo`
-    python benchmarks/bench_unseen.py --demo D --ablation            # also the no-vq fusion
+    python benchmarks/bench_unseen.py --demo fsfnet-demo     # after `fsfnet demo`
+    python benchmarks/bench_unseen.py --demo D --ablation    # also the no-vq, free-edge fusions
 """
 
 from __future__ import annotations
@@ -49,25 +50,31 @@ def main() -> None:
     parser.add_argument("--demo", type=Path, required=True, help="output folder of fsfnet demo")
     parser.add_argument("--scenes", type=int, default=2, help="scenes per unseen world")
     parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--ablation", action="store_true", help="also the demo's no-vq fusion")
+    parser.add_argument(
+        "--ablation", action="store_true", help="also the demo's no-vq (and free-edge) fusions"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/unseen"), help="the worlds' data")
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.demo / "train" / "fusion" / "best.pt"
-    # the paper's BEV flow, the per-object one, and both on the past poses (the tiny preset
-    # reads the per-object one: on the past poses where a world has them, else estimated)
+    # the paper's BEV flow, the per-object one, both on the past poses, and the per-object
+    # ones with the band extended from the grid's edge (the tiny preset reads the last: on the
+    # past poses where a world has them, else estimated)
     baselines = (
         "copy",
         "bevflow",
         "bevflow-instances",
         "bevflow-poses",
         "bevflow-instances-poses",
+        "bevflow-instances-edge",
+        "bevflow-instances-poses-edge",
     )
     methods: list[Method] = [build_method(n, None) for n in baselines]
     methods += [build_method(n, str(checkpoint), "cpu") for n in ("vq-mamba", "fsfnet")]
-    if args.ablation:
-        no_vq = args.demo / "train" / "no-vq" / "fusion" / "best.pt"
-        methods.append(Renamed("no-vq", build_method("fsfnet", str(no_vq), "cpu")))
+    for ablation in ("no-vq", "fsfnet-free-edge") if args.ablation else ():
+        variant = args.demo / "train" / ablation / "fusion" / "best.pt"
+        if ablation == "no-vq" or variant.is_file():  # no-vq must be there; the other may
+            methods.append(Renamed(ablation, build_method("fsfnet", str(variant), "cpu")))
     grid = checkpoint_data_config(str(checkpoint))["grid"]
     splits = {"demo test scenes (seen world)": (args.demo / "data", "test")}
     for name, knobs in WORLDS.items():
@@ -97,7 +104,7 @@ def main() -> None:
         started = time.perf_counter()
         # the street has no poses: its learned rows estimate the ego motion (and warn)
         posed = "rel_motion" in windows[0]
-        tables = score(windows, [m for m in methods if posed or not m.name.endswith("-poses")])
+        tables = score(windows, [m for m in methods if posed or "-poses" not in m.name])
         seconds = time.perf_counter() - started
         print(f"\n{title}: {(len(windows) + 1) // 2} windows ({seconds:.0f} s)")
         print(markdown(tables))

@@ -178,6 +178,16 @@ def test_warp_equals_opencv_slice_by_slice(h: np.ndarray) -> None:
     np.testing.assert_array_equal(bevflow.warp(vol, h), warp_reference(vol, h))
 
 
+def test_an_extended_warp_is_opencvs_replicated_border_with_the_movers_free() -> None:
+    vol = random_labels(np.random.default_rng(5), (37, 45, 6))
+    h = np.array([[0.9613, -0.2756, 9.31], [0.2756, 0.9613, -4.13], [0.0, 0.0, 1.0]])
+    inside = bevflow.warp(np.zeros((37, 45, 1), np.uint8), h)[..., 0] != FREE
+    replicated = warp_reference(vol, h, cv2.BORDER_REPLICATE)
+    expected = np.where(inside[..., None] | ~np.isin(replicated, MOVABLE_CLASSES), replicated, FREE)
+    np.testing.assert_array_equal(bevflow.warp(vol, h, edge="extend"), expected)
+    assert (expected[~inside] != FREE).any()
+
+
 def test_warp_of_a_batch_warps_every_frame() -> None:
     vols = random_labels(np.random.default_rng(5), (3, 20, 24, 16))
     h = np.array([[0.99, -0.1, 2.5], [0.1, 0.99, 1.2], [0.0, 0.0, 1.0]])
@@ -421,6 +431,7 @@ POINTS = np.arange(12, dtype=np.float64).reshape(6, 2)
         (lambda: bevflow.forecast(HISTORY, motion="magic"), "motion"),  # type: ignore[arg-type]
         (lambda: bevflow.forecast(HISTORY, model="affine"), "model"),  # type: ignore[arg-type]
         (lambda: bevflow.forecast(HISTORY, edge="wrap"), "edge"),  # type: ignore[arg-type]
+        (lambda: bevflow.warp(VOL, np.eye(3), edge="wrap"), "edge"),  # type: ignore[arg-type]
         (lambda: bevflow.forecast(HISTORY, steps=2, ego_motion=np.eye(3)[None]), "ego_motion"),
         (
             lambda: bevflow.forecast(HISTORY, steps=1, ego_motion=np.eye(3)[None] * np.nan),

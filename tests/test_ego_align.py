@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fsfnet import bevflow
 from fsfnet.geometry import yaw_pose
+from fsfnet.labels import FREE
 from fsfnet.labels import VOXEL_SIZE as VOXEL
 from fsfnet.models.ego_align import align_history, alignment_homographies
 from fsfnet.testing import drive, random_boxes, render
@@ -23,6 +25,17 @@ def test_the_last_frame_seen_from_future_frame_k_is_bev_flow_filled_by_copying()
         assert 0.2 < seen.mean() < 1.0
         np.testing.assert_array_equal(aligned[0, k, -1][seen], forecast[k][seen])
         np.testing.assert_array_equal(aligned[0, k, -1][~seen], frames[-1][~seen])
+
+
+def test_an_extended_band_is_the_bev_flow_forecast_with_its_edge_extended() -> None:
+    frames, _ = drive(seed=3, frames=4, shape=SHAPE)
+    aligned, covered = align_history(frames[None], steps=3, band="extend")
+    np.testing.assert_array_equal(covered, align_history(frames[None], steps=3)[1])
+    forecast = bevflow.forecast(frames, steps=3, edge="extend")
+    np.testing.assert_array_equal(aligned[0, :, -1], forecast)
+    assert (aligned[0, :, -1][~covered[0, :, -1]] != FREE).any()
+    with pytest.raises(ValueError, match="band must be one of"):
+        align_history(frames[None], steps=3, band="free")
 
 
 def test_a_static_world_driven_at_constant_motion_aligns_onto_the_true_future() -> None:

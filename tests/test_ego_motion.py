@@ -209,9 +209,10 @@ def test_the_model_extrapolates_the_past_motion_it_is_given() -> None:
     expected_bev = bevflow.forecast(history, 4, motion, coming, edge=edge)  # type: ignore[arg-type]
     np.testing.assert_array_equal(bev, expected_bev)
     frames, _ = model.vq.aligned(torch.from_numpy(history).long(), past)
-    expected, _ = align_history(history, 4, window_homographies(past, 4, GRID))
+    band = model.cfg.predictor.aligned_band
+    expected, _ = align_history(history, 4, window_homographies(past, 4, GRID), band)
     np.testing.assert_array_equal(frames.numpy(), expected)
-    assert not np.array_equal(expected, align_history(history, 4)[0])  # not the estimate
+    assert not np.array_equal(expected, align_history(history, 4, band=band)[0])  # not estimated
     # one sequence takes (H - 1, 4, 4); the full forecast runs with it
     one = model.forecast(history[0], past_motion=past[0])
     assert one.shape == (4, *GRID) and one.dtype == np.uint8

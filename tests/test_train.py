@@ -127,14 +127,20 @@ def test_each_stage_starts_from_the_previous_one(trained: Path) -> None:
 
 def test_fusion_starts_at_the_bev_flow_and_keeps_the_best(trained: Path) -> None:
     # The untrained fusion is validated first: it scores what BEV flow scores, and best.pt
-    # is the checkpoint with the highest validation mIoU among it and the trained ones.
+    # is the first checkpoint, among it and the trained ones, whose validation mIoU no later
+    # one beats by more than the stage's keep_margin.
     stage = trained / "fusion"
     start = load_checkpoint(stage / "epoch-000.pt")
     assert start["step"] == 0
     assert start["metrics"]["miou"] == pytest.approx(start["metrics"]["bevflow_miou"])
     scores = [load_checkpoint(path)["metrics"]["miou"] for path in sorted(stage.glob("epoch-*"))]
     assert len(scores) >= 2
-    assert load_checkpoint(stage / "best.pt")["metrics"]["miou"] == max(scores)
+    margin = FSFNetConfig.from_dict(start["config"]).train.fusion.keep_margin
+    assert margin == 0.1  # the tiny preset's
+    kept = scores[0]
+    for score in scores[1:]:
+        kept = score if score > kept + margin else kept
+    assert load_checkpoint(stage / "best.pt")["metrics"]["miou"] == kept
 
 
 def test_predictor_keeps_its_best_code_accuracy(trained: Path) -> None:

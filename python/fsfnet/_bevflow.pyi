@@ -37,8 +37,9 @@ SIMD: str
 def height_map(vol: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """``(..., X, Y)``: 1 + index of the highest non-free voxel of each column, 0 if empty."""
 
-def warp(vol: NDArray[np.uint8], h: NDArray[np.float64]) -> NDArray[np.uint8]:
-    """Every ``(X, Y, Z)`` frame of ``vol`` warped by ``h`` (nearest column, outside free)."""
+def warp(vol: NDArray[np.uint8], h: NDArray[np.float64], edge: str = "free") -> NDArray[np.uint8]:
+    """Every ``(X, Y, Z)`` frame of ``vol`` warped by ``h`` (nearest column; outside free, or
+    with ``edge="extend"`` the nearest edge column's static voxels)."""
 
 def flow(h: NDArray[np.float64], rows: int, cols: int) -> NDArray[np.float32]:
     """``(rows, cols, 2)`` BEV flow ``H p - p``, channels ``(du, dv)``."""

@@ -181,7 +181,7 @@ def flow(H: ArrayLike, shape: Sequence[int]) -> np.ndarray:
     return _bevflow.flow(_float64(H, "H", "a (3, 3) homography"), shape[0], shape[1])
 
 
-def warp(vol: ArrayLike, H: ArrayLike) -> np.ndarray:
+def warp(vol: ArrayLike, H: ArrayLike, edge: Edge = "free") -> np.ndarray:
     """Nearest-neighbour column warp of label volumes.
 
     Each output column ``p`` takes the source column nearest to ``H^-1 p``; columns from
@@ -191,8 +191,11 @@ def warp(vol: ArrayLike, H: ArrayLike) -> np.ndarray:
     Args:
         vol: uint8 labels ``(..., X, Y, Z)``; every frame is warped by the same ``H``.
         H: float64 ``(3, 3)`` invertible homography.
+        edge: ``"extend"`` fills the columns from outside as :func:`forecast` does (the
+            nearest edge column's voxels, ``cv2.BORDER_REPLICATE``, those of movable classes
+            free) instead of leaving them free.
     """
-    return _bevflow.warp(_array(vol), _float64(H, "H", "a (3, 3) homography"))
+    return _bevflow.warp(_array(vol), _float64(H, "H", "a (3, 3) homography"), edge=edge)
 
 
 def _ego_homographies(

@@ -83,6 +83,11 @@ class StageSchedule:
     # Also validate every N optimizer steps inside an epoch, updating best.pt only (0: off):
     # the demo's time-limited fusion is shorter than an epoch.
     val_steps: int = 0
+    # best.pt is replaced only by a validation score more than this above the best so far
+    # (in the stage's score's units: mIoU points for the fusion). 0: by any gain. A small
+    # validation split scores a step that learned nothing a few thousandths of a point
+    # above the start by chance, and the test scenes then pay for it.
+    keep_margin: float = 0.0
 
     def __post_init__(self) -> None:
         self.check(_SOME_STAGE)
@@ -95,7 +100,7 @@ class StageSchedule:
                 raise InputError(f"{where}.{name} must be in [0, {MAX_COUNT}], got {value!r}")
         if not self.lr > 0:
             raise InputError(f"{where}.lr must be > 0, got {self.lr!r}")
-        for name in ("fast_lr_scale", "val_steps"):
+        for name in ("fast_lr_scale", "val_steps", "keep_margin"):
             if getattr(self, name) < 0:
                 raise InputError(f"{where}.{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -200,7 +205,8 @@ class TrainConfig:
         return cls(
             tokenizer=StageSchedule(epochs=8, lr=2e-3),
             predictor=StageSchedule(epochs=8, lr=2e-3, fast_lr_scale=30.0),
-            fusion=StageSchedule(epochs=4, lr=3e-3, fast_lr_scale=10.0),
+            # keep_margin: the demo validates on 12 windows of one scene
+            fusion=StageSchedule(epochs=4, lr=3e-3, fast_lr_scale=10.0, keep_margin=0.1),
             batch_size=2,
             warmup_steps=20,
             workers=0,  # loading a small grid is cheaper than a worker process on 2 cores

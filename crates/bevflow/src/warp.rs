@@ -198,15 +198,21 @@ fn edge_source(inv: &Homography, start: [f64; 3], u: usize, grid: Grid) -> Optio
     Some(y.clamp(0.0, max_v) as usize * grid.y + x.clamp(0.0, max_u) as usize)
 }
 
-/// Warps every frame of `(N, X, Y, Z)` labels by `h`, frames in parallel.
-pub fn warp(vols: &[u8], grid: Grid, h: &Homography) -> Result<Vec<u8>> {
+/// Warps every frame of `(N, X, Y, Z)` labels by `h`, frames in parallel; `edge` says what
+/// the columns entering from outside hold.
+pub fn warp(vols: &[u8], grid: Grid, h: &Homography, edge: Edge) -> Result<Vec<u8>> {
     frame_count("vol", vols, grid)?;
     crate::grid::check_labels("vol", vols)?;
     let inv = inverse_unscaled("H", h)?;
     let mut out = crate::error::filled_vec("vol", Some(vols.len()), FREE)?;
     out.par_chunks_mut(grid.voxels())
         .zip(vols.par_chunks(grid.voxels()))
-        .for_each(|(dst, src)| warp_frame(src, grid, &inv, dst));
+        .for_each(|(dst, src)| {
+            warp_frame(src, grid, &inv, dst);
+            if edge == Edge::Extend {
+                extend_edge(src, grid, &inv, dst);
+            }
+        });
     Ok(out)
 }
 
@@ -246,13 +252,13 @@ mod tests {
     fn identity_warp_is_a_copy() {
         let grid = Grid::new("vol", 5, 7, 3).unwrap();
         let vol = ramp(grid);
-        assert_eq!(warp(&vol, grid, &Homography::identity()).unwrap(), vol);
+        assert_eq!(warp(&vol, grid, &Homography::identity(), Edge::Free).unwrap(), vol);
     }
 
     #[test]
     fn labels_above_free_are_refused() {
         let grid = Grid::new("vol", 2, 2, 1).unwrap();
-        let err = warp(&[0, 18, 3, 17], grid, &Homography::identity()).unwrap_err();
+        let err = warp(&[0, 18, 3, 17], grid, &Homography::identity(), Edge::Free).unwrap_err();
         assert_eq!(err.argument, "vol");
     }
 
@@ -262,7 +268,7 @@ mod tests {
         let vol = ramp(grid);
         // u (axis 1) += 2, v (axis 0) += 1
         let h = Homography::new(1.0, 0.0, 2.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0);
-        let out = warp(&vol, grid, &h).unwrap();
+        let out = warp(&vol, grid, &h, Edge::Free).unwrap();
         for x in 0..grid.x {
             for y in 0..grid.y {
                 for k in 0..grid.z {
@@ -284,9 +290,7 @@ mod tests {
         let vol = ramp(grid);
         // u (axis 1) += 2, v (axis 0) += 1: rows x < 1 and columns y < 2 enter from outside
         let h = Homography::new(1.0, 0.0, 2.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0);
-        let inv = h.try_inverse().unwrap();
-        let mut out = warp(&vol, grid, &h).unwrap();
-        extend_edge(&vol, grid, &inv, &mut out);
+        let out = warp(&vol, grid, &h, Edge::Extend).unwrap();
         for x in 0..grid.x {
             for y in 0..grid.y {
                 let (sx, sy) = ((x.max(1) - 1), (y.max(2) - 2));
@@ -364,7 +368,7 @@ mod tests {
     #[test]
     fn singular_homography_is_rejected() {
         let grid = Grid::new("vol", 2, 2, 1).unwrap();
-        assert!(warp(&[0; 4], grid, &Homography::zeros()).is_err());
+        assert!(warp(&[0; 4], grid, &Homography::zeros(), Edge::Free).is_err());
         assert!(flow(&Homography::zeros(), 2, 2).is_err());
         // rows 0 and 1 dependent: a collapse onto a line
         let rank_two = Homography::new(1.0, 2.0, 0.0, 2.0, 4.0, 0.0, 0.0, 0.0, 1.0);

@@ -13,9 +13,11 @@ the last history frame ``T`` by ``H_T ... H_{j+1}`` and, extrapolating the last 
 motion, into future frame ``T + k`` by ``H_T^k`` after that. Each history frame is warped
 there (:func:`fsfnet.bevflow.warp`) and marked with the columns the warp covers. Columns the
 warp brings in from outside the grid, which nothing in the history has seen, keep what the
-frame itself shows at that cell (Copy-Paste's guess; free would say "nothing there", which
-is rarely true of the road ahead). So the last frame seen from future frame ``k`` is the
-BEV-flow forecast of step ``k`` wherever that forecast knows something, and Copy-Paste
+frame itself shows at that cell (``band="copy"``: Copy-Paste's guess; free would say
+"nothing there", which is rarely true of the road ahead) or take the static voxels of the
+edge column nearest to where they came from (``band="extend"``: the scene goes on, as the
+BEV flow's ``edge="extend"`` has it). So the last frame seen from future frame ``k`` is the
+BEV-flow forecast of step ``k`` wherever that forecast knows something, and the guess
 elsewhere; what is left for the predictor to learn is what that gets wrong: the cells that
 enter the grid, objects that move on their own, and the drift of an extrapolated turn.
 
@@ -32,6 +34,8 @@ import numpy as np
 
 from fsfnet import bevflow
 from fsfnet.labels import FREE
+
+ALIGNED_BANDS = ("copy", "extend")  # what the columns from outside the grid hold
 
 
 def history_homographies(history: np.ndarray) -> np.ndarray:
@@ -77,7 +81,7 @@ def alignment_homographies(
 
 
 def align_history(
-    history: np.ndarray, steps: int, motion: np.ndarray | None = None
+    history: np.ndarray, steps: int, motion: np.ndarray | None = None, band: str = "copy"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Histories ``(b, t, x, y, z)`` uint8 seen from each future frame; ``motion``, the
     windows' known ego motion ``(b, t - 1 + steps, 3, 3)`` or None, as in
@@ -85,9 +89,12 @@ def align_history(
 
     Returns ``(frames, covered)``: ``frames`` uint8 ``(b, steps, t, x, y, z)``, history frame
     ``j`` warped into future frame ``k``; ``covered`` bool ``(b, steps, t, x, y)``, the
-    columns of that warp that came from inside the grid (the others hold frame ``j``'s own
-    column at that cell).
+    columns of that warp that came from inside the grid. The others hold frame ``j``'s own
+    column at that cell (``band="copy"``) or the static voxels of the edge column nearest to
+    where they came from (``band="extend"``, :func:`fsfnet.bevflow.warp`'s ``edge``).
     """
+    if band not in ALIGNED_BANDS:
+        raise ValueError(f"band must be one of {ALIGNED_BANDS}, got {band!r}")
     b, t, x, y, _ = history.shape
     if motion is not None and motion.shape[0] != b:
         raise ValueError(f"motion holds {motion.shape[0]} windows for {b} histories")
@@ -99,7 +106,10 @@ def align_history(
         for k in range(steps):
             for j in range(t):
                 seen = bevflow.warp(inside, maps[k, j])[..., 0] != FREE
-                warped = bevflow.warp(history[i, j], maps[k, j])
-                frames[i, k, j] = np.where(seen[..., None], warped, history[i, j])
+                if band == "extend":
+                    frames[i, k, j] = bevflow.warp(history[i, j], maps[k, j], edge="extend")
+                else:
+                    warped = bevflow.warp(history[i, j], maps[k, j])
+                    frames[i, k, j] = np.where(seen[..., None], warped, history[i, j])
                 covered[i, k, j] = seen
     return frames, covered

@@ -196,6 +196,7 @@ class Trainer:
         self.epochs = schedule.epochs
         self.max_steps = schedule.steps
         self.val_steps = schedule.val_steps  # validation inside an epoch too (best.pt only)
+        self.keep_margin = schedule.keep_margin
         self.module = ctx.wrap(stage.module)
         lr = schedule.lr
         params = stage.param_groups(lr)
@@ -435,7 +436,9 @@ class Trainer:
         last = self.out_dir / "last.pt"
         if self.ctx.is_main:
             score = self.stage.score(metrics)
-            improved = self.best_score is None or (score is not None and score > self.best_score)
+            improved = self.best_score is None or (
+                score is not None and score > self.best_score + self.keep_margin
+            )
             if improved and score is not None:
                 self.best_score = score
             state: dict[str, Any] = {

@@ -217,17 +217,19 @@ fn height_map<'py>(
 
 /// Nearest-neighbour column warp of `(..., X, Y, Z)` volumes by `H`.
 #[pyfunction]
-#[pyo3(name = "warp")]
+#[pyo3(name = "warp", signature = (vol, h, edge=Scalar::Is("free".into())), text_signature = "(vol, h, edge='free')")]
 fn warp_volume<'py>(
     py: Python<'py>,
     vol: &Bound<'py, PyAny>,
     h: &Bound<'py, PyAny>,
+    edge: Scalar<String>,
 ) -> PyResult<Bound<'py, PyArrayDyn<u8>>> {
     let vol = Array::<u8>::read(vol, "vol", VOLUMES)?;
     let grid = Grid::of_volumes("vol", vol.shape())?;
     let h = homography_arg(h, "H")?;
+    let edge = Edge::parse(&edge.get("edge", "a string")?)?;
     let data = vol.data();
-    let out = detached(py, None, || crate::warp(data, grid, &h))?;
+    let out = detached(py, None, || crate::warp(data, grid, &h, edge))?;
     to_py(py, vol.shape(), out)
 }
 
