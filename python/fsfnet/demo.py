@@ -412,8 +412,9 @@ def validation_summary(checkpoint: Path) -> str:
     )
     if step == 0 or fused <= bev:
         line += (
-            "\nnote: the trained fusion did not beat BEV flow on validation within the budget; "
-            "the kept FSF-Net is the untrained fusion, which forecasts what BEV flow does"
+            "\nnote: the trained fusion did not beat BEV flow on validation (by more than "
+            "train.fusion.keep_margin) within the budget; the kept FSF-Net is the untrained "
+            "fusion, which forecasts what BEV flow does"
             if step == 0
             else "\nnote: the kept fusion is not better than BEV flow on validation"
         )
