@@ -137,7 +137,15 @@ def test_unknown_method_lists_the_valid_names(checkpoint: str | None) -> None:
         build_method("bogus", checkpoint)
     message = str(info.value)
     assert "needs a checkpoint" not in message
-    for valid in ("copy", "bevflow", "bevflow-cv", "bevflow-instances", "fsfnet", "no-fusion"):
+    for valid in (
+        "copy",
+        "bevflow",
+        "bevflow-cv",
+        "bevflow-instances",
+        "-edge",
+        "fsfnet",
+        "no-fusion",
+    ):
         assert valid in message
 
 

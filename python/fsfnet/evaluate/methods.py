@@ -29,7 +29,6 @@ BASELINES: tuple[str, ...] = (
     "bevflow-instances",
     "bevflow-poses",
     "bevflow-instances-poses",
-    "bevflow-instances-poses-edge",
 )
 EDGE_SUFFIX = "-edge"  # any BEV-flow baseline with the band extended from the grid's edge
 DISPLAY_NAMES: dict[str, str] = {
@@ -230,8 +229,9 @@ def build_method(
     learned = tuple(v for v in VARIANTS if v not in BASELINES)
     if name not in learned:
         raise InputError(
-            f"unknown method {name!r}; the baselines are {', '.join(BASELINES)} and the "
-            f"learned methods (with --checkpoint) are {', '.join(learned)}"
+            f"unknown method {name!r}; the baselines are {', '.join(BASELINES)} (each BEV "
+            f"flow also with {EDGE_SUFFIX}) and the learned methods (with --checkpoint) are "
+            f"{', '.join(learned)}"
         )
     if checkpoint is None:
         raise InputError(
