@@ -7,7 +7,7 @@ use bevflow::estimate::{estimate_homography, EstimateParams};
 use bevflow::forecast::{forecast, ForecastParams, HistoryShape};
 use bevflow::heightmap::height_map_unchecked;
 use bevflow::matching::correspondences;
-use bevflow::{warp, Grid, Homography};
+use bevflow::{warp, Edge, Grid, Homography};
 
 fn time<T>(name: &str, reps: usize, mut f: impl FnMut() -> T) -> T {
     let reps = std::env::var("REPS")
@@ -61,7 +61,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         estimate_homography(&h0, &h1, 200, 200, &params)
     })?;
     println!("ratio {ratio:.3}\n{h}");
-    time("warp", 50, || warp(b, grid, &Homography::identity()))?;
+    time("warp", 50, || {
+        warp(b, grid, &Homography::identity(), Edge::Free)
+    })?;
     let p = ForecastParams::default();
     time("forecast", 20, || {
         forecast(

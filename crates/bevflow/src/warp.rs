@@ -252,7 +252,10 @@ mod tests {
     fn identity_warp_is_a_copy() {
         let grid = Grid::new("vol", 5, 7, 3).unwrap();
         let vol = ramp(grid);
-        assert_eq!(warp(&vol, grid, &Homography::identity(), Edge::Free).unwrap(), vol);
+        assert_eq!(
+            warp(&vol, grid, &Homography::identity(), Edge::Free).unwrap(),
+            vol
+        );
     }
 
     #[test]
