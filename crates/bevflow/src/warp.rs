@@ -166,18 +166,30 @@ impl Edge {
 /// the grid take the static voxels of the nearest source column ([`Edge::Extend`]). A column
 /// with no finite source (sent to infinity) stays free.
 pub fn extend_edge(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
-    let z = grid.z;
-    for (v, row) in out.chunks_exact_mut(grid.y * z).enumerate() {
-        let start = row_start(inv, v);
-        for (u, column) in row.chunks_exact_mut(z).enumerate() {
-            if let Some(i) = edge_source(inv, start, u, grid) {
-                let source = &vol[i * z..(i + 1) * z];
-                for (o, &label) in column.iter_mut().zip(source) {
-                    *o = if is_movable(label) { FREE } else { label };
+    let (z, outside) = (grid.z, grid.cells() as u32);
+    let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
+    let mut sources = vec![0u32; grid.y];
+    vectorized(
+        #[inline(always)]
+        || {
+            for (v, row) in out.chunks_exact_mut(grid.y * z).enumerate() {
+                let start = row_start(inv, v);
+                // the warp's own source cells first (vectorised); only the band's get clamped
+                row_sources(inv, start, grid, &us, &mut sources);
+                for (u, column) in row.chunks_exact_mut(z).enumerate() {
+                    if sources[u] != outside {
+                        continue;
+                    }
+                    if let Some(i) = edge_source(inv, start, u, grid) {
+                        let source = &vol[i * z..(i + 1) * z];
+                        for (o, &label) in column.iter_mut().zip(source) {
+                            *o = if is_movable(label) { FREE } else { label };
+                        }
+                    }
                 }
             }
-        }
-    }
+        },
+    );
 }
 
 /// The grid cell nearest to the source of output cell `(u, v)` (`start` = [`row_start`]),
