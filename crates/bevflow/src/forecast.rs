@@ -14,7 +14,7 @@ use crate::grid::{check_labels, Grid};
 use crate::heightmap::{height_map_checked, height_map_unchecked};
 use crate::homography::{check_finite, inverse_unscaled, Homography};
 use crate::instances::{background, movers, paste_movers, ObjectParams};
-use crate::warp::{extend_edge, warp_frame, Edge};
+use crate::warp::{warp_frame, Edge};
 
 /// Where the motion of the forecast comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -395,10 +395,7 @@ impl<'a> Forecast<'a> {
             match pair {
                 None => {
                     for (frame, inv) in frames_out {
-                        warp_frame(last, grid, inv, frame);
-                        if params.edge == Edge::Extend {
-                            extend_edge(last, grid, inv, frame);
-                        }
+                        warp_frame(last, grid, inv, params.edge, frame);
                     }
                 }
                 Some(pair) => {
@@ -410,10 +407,7 @@ impl<'a> Forecast<'a> {
                     let (ids, movers) = movers(&history, grid, &pair, &params.objects);
                     let scene = background(prev, last, grid, &pair, &ids, &movers);
                     for (k, (frame, inv)) in frames_out.enumerate() {
-                        warp_frame(&scene, grid, inv, frame);
-                        if params.edge == Edge::Extend {
-                            extend_edge(&scene, grid, inv, frame);
-                        }
+                        warp_frame(&scene, grid, inv, params.edge, frame);
                         paste_movers(last, grid, &ids, &movers, &per_step[k], k + 1, frame);
                     }
                 }

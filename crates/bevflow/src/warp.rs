@@ -10,14 +10,15 @@ use crate::simd::vectorized;
 use crate::FREE;
 
 /// Warps one validated frame: output column `p` takes the source column nearest to
-/// `H^-1 p` (ties to even, as OpenCV's `INTER_NEAREST`); columns from outside become free.
+/// `H^-1 p` (ties to even, as OpenCV's `INTER_NEAREST`); columns from outside become free,
+/// or with [`Edge::Extend`] take the static voxels of the nearest source column.
 /// Exact ties (a source coordinate of k + 0.5 to the last bit) may round otherwise than in a
 /// given OpenCV version; everywhere else the result is OpenCV's.
-pub fn warp_frame(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
+pub fn warp_frame(vol: &[u8], grid: Grid, inv: &Homography, edge: Edge, out: &mut [u8]) {
     if grid.z == 16 {
-        warp_columns::<16>(vol, grid, inv, out);
+        warp_columns::<16>(vol, grid, inv, edge, out);
     } else {
-        warp_any(vol, grid, inv, out);
+        warp_any(vol, grid, inv, edge, out);
     }
 }
 
@@ -101,19 +102,37 @@ fn row_sources(inv: &Homography, start: [f64; 3], grid: Grid, us: &[f64], source
 
 /// Columns of `Z` levels moved as arrays (no `memcpy` call per column): the source cells of
 /// a row first, then one gather.
-fn warp_columns<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
+fn warp_columns<const Z: usize>(
+    vol: &[u8],
+    grid: Grid,
+    inv: &Homography,
+    edge: Edge,
+    out: &mut [u8],
+) {
     let (src, _) = vol.as_chunks::<Z>();
     let (dst, _) = out.as_chunks_mut::<Z>();
     // f64 column numbers: u64 -> f64 conversions are slow on x86-64
     let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
     let mut sources = vec![0u32; grid.y];
+    let outside = grid.cells() as u32;
     vectorized(
         #[inline(always)]
         || {
             for (v, row) in dst.chunks_exact_mut(grid.y).enumerate() {
-                row_sources(inv, row_start(inv, v), grid, &us, &mut sources);
+                let start = row_start(inv, v);
+                row_sources(inv, start, grid, &us, &mut sources);
                 for (column, &s) in row.iter_mut().zip(&sources) {
                     *column = *src.get(s as usize).unwrap_or(&[FREE; Z]);
+                }
+                if edge == Edge::Extend {
+                    // only the band's cells are clamped, one at a time
+                    for (u, column) in row.iter_mut().enumerate() {
+                        if sources[u] == outside {
+                            if let Some(i) = edge_source(inv, start, u, grid) {
+                                extend_column(&src[i], column);
+                            }
+                        }
+                    }
                 }
             }
         },
@@ -121,16 +140,28 @@ fn warp_columns<const Z: usize>(vol: &[u8], grid: Grid, inv: &Homography, out: &
 }
 
 /// Any number of levels.
-fn warp_any(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
+fn warp_any(vol: &[u8], grid: Grid, inv: &Homography, edge: Edge, out: &mut [u8]) {
     let z = grid.z;
     for (v, row) in out.chunks_exact_mut(grid.y * z).enumerate() {
         let start = row_start(inv, v);
         for (u, column) in row.chunks_exact_mut(z).enumerate() {
             match source_index(inv, start, u, grid) {
                 Some(i) => column.copy_from_slice(&vol[i * z..(i + 1) * z]),
+                None if edge == Edge::Extend => match edge_source(inv, start, u, grid) {
+                    Some(i) => extend_column(&vol[i * z..(i + 1) * z], column),
+                    None => column.fill(FREE),
+                },
                 None => column.fill(FREE),
             }
         }
+    }
+}
+
+/// [`Edge::Extend`]'s column: the static voxels of `source`, its movable ones free.
+#[inline(always)]
+fn extend_column(source: &[u8], column: &mut [u8]) {
+    for (o, &label) in column.iter_mut().zip(source) {
+        *o = if is_movable(label) { FREE } else { label };
     }
 }
 
@@ -162,36 +193,6 @@ impl Edge {
     }
 }
 
-/// After [`warp_frame`] of `vol` by `inv` into `out`: the columns whose source lies outside
-/// the grid take the static voxels of the nearest source column ([`Edge::Extend`]). A column
-/// with no finite source (sent to infinity) stays free.
-pub fn extend_edge(vol: &[u8], grid: Grid, inv: &Homography, out: &mut [u8]) {
-    let (z, outside) = (grid.z, grid.cells() as u32);
-    let us: Vec<f64> = (0..grid.y as u32).map(f64::from).collect();
-    let mut sources = vec![0u32; grid.y];
-    vectorized(
-        #[inline(always)]
-        || {
-            for (v, row) in out.chunks_exact_mut(grid.y * z).enumerate() {
-                let start = row_start(inv, v);
-                // the warp's own source cells first (vectorised); only the band's get clamped
-                row_sources(inv, start, grid, &us, &mut sources);
-                for (u, column) in row.chunks_exact_mut(z).enumerate() {
-                    if sources[u] != outside {
-                        continue;
-                    }
-                    if let Some(i) = edge_source(inv, start, u, grid) {
-                        let source = &vol[i * z..(i + 1) * z];
-                        for (o, &label) in column.iter_mut().zip(source) {
-                            *o = if is_movable(label) { FREE } else { label };
-                        }
-                    }
-                }
-            }
-        },
-    );
-}
-
 /// The grid cell nearest to the source of output cell `(u, v)` (`start` = [`row_start`]),
 /// when that source lies outside the grid; `None` inside (the warp filled the cell) or
 /// without a finite source. OpenCV's arithmetic, as [`source_index`].
@@ -219,12 +220,7 @@ pub fn warp(vols: &[u8], grid: Grid, h: &Homography, edge: Edge) -> Result<Vec<u
     let mut out = crate::error::filled_vec("vol", Some(vols.len()), FREE)?;
     out.par_chunks_mut(grid.voxels())
         .zip(vols.par_chunks(grid.voxels()))
-        .for_each(|(dst, src)| {
-            warp_frame(src, grid, &inv, dst);
-            if edge == Edge::Extend {
-                extend_edge(src, grid, &inv, dst);
-            }
-        });
+        .for_each(|(dst, src)| warp_frame(src, grid, &inv, edge, dst));
     Ok(out)
 }
 
@@ -371,7 +367,7 @@ mod tests {
             // every instruction set the CPU has, each against the scalar formula
             let warps = crate::simd::tests::every_level(|| {
                 let mut fast = vec![0u8; vol.len()];
-                warp_columns::<16>(&vol, grid, &inv, &mut fast);
+                warp_columns::<16>(&vol, grid, &inv, Edge::Free, &mut fast);
                 fast
             });
             for (level, fast) in warps {
