@@ -32,6 +32,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from bench_train import _median_seconds
 from fsfnet.config import FSFNetConfig
 from fsfnet.models.fsfnet import FSFNet
+from fsfnet.train.trainer import adamw
 
 GRIDS = {"tiny": (64, 64, 16), "paper": (200, 200, 16)}
 STAGES = ("tokenizer", "predictor", "fusion")
@@ -79,7 +80,7 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
         stage = STAGE_TYPES[name](model, torch.device("cpu"))
         module = stage.module.train()
         params = [p for p in module.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW(params, lr=1e-5)
+        optimizer = adamw([{"params": params}], 1e-5)
         inputs = stage.inputs(batch)  # fills the stage's caches, as after the first epoch
 
         def step(module=module, optimizer=optimizer, stage=stage) -> None:

@@ -168,6 +168,26 @@ def test_head_layout_gain_and_height_bias() -> None:
         _tokenizer(_small_config(class_head="mlp"))
 
 
+def test_table_head_equals_its_formula_in_values_and_gradients() -> None:
+    torch.manual_seed(9)
+    tokenizer = _tokenizer(_small_config(height_bias=True, logit_gain=3.0))
+    with torch.no_grad():
+        tokenizer.height_bias.copy_(torch.randn(8, 18))
+    latents = torch.randn(1, 2, 4, 4, tokenizer.cfg.code_dim)
+    weights = torch.randn(1, 2, 16, 16, 8, 18)
+    params = (tokenizer.embed.weight, tokenizer.class_bias, tokenizer.height_bias)
+    logits = tokenizer._decode_latents(latents, (16, 16, 8))  # (b, t, x, y, z, k)
+    got = torch.autograd.grad((logits * weights).sum(), params)
+    maps = latents.reshape(2, 4, 4, -1).permute(0, 3, 1, 2)
+    feats = tokenizer.decoder(maps).reshape(1, 2, 8, -1, 16, 16).permute(0, 1, 4, 5, 2, 3)
+    bias = tokenizer.class_bias + 3.0 * tokenizer.height_bias
+    expected = bias + 3.0 * (feats @ tokenizer.embed.weight.t())
+    want = torch.autograd.grad((expected * weights).sum(), params)
+    torch.testing.assert_close(logits, expected, rtol=1e-5, atol=1e-5)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
 def test_zero_initialised_temporal_mamba_starts_as_identity() -> None:
     torch.manual_seed(8)
     frames = torch.randint(0, 18, (1, 3, 16, 16, 8))

@@ -19,7 +19,7 @@ from fsfnet.data.synth import generate
 from fsfnet.models.fsfnet import FSFNet
 from fsfnet.models.mamba import Mamba
 from fsfnet.train.checkpoint import load_checkpoint, load_weights, save_checkpoint
-from fsfnet.train.trainer import _Plan, decay_groups
+from fsfnet.train.trainer import _Plan, adamw, decay_groups
 
 GRID = (32, 32, 16)
 SMALL = [
@@ -357,6 +357,26 @@ def test_only_weight_matrices_decay() -> None:
         0.0: ["A_log", "D", "conv1d.bias", "dt_proj.bias"],
     }  # fmt: skip
     assert all(g["lr"] == 0.5 for g in groups)
+
+
+def test_adamw_takes_the_fused_kernel_and_the_default_update() -> None:
+    torch.manual_seed(0)
+    models = [Mamba(8, d_state=4) for _ in range(2)]
+    models[1].load_state_dict(models[0].state_dict())
+    groups = [decay_groups([{"params": list(m.parameters()), "lr": 0.01}], 0.01) for m in models]
+    fused, plain = adamw(groups[0], 0.01), torch.optim.AdamW(groups[1], lr=0.01)
+    version = tuple(int(v) for v in torch.__version__.split(".")[:2])
+    assert fused.defaults["fused"] is (version >= (2, 4))  # CPU support came with 2.4
+    start = models[0].in_proj.weight.detach().clone()
+    x = torch.randn(2, 5, 8)
+    for _ in range(3):
+        for model, optimizer in zip(models, (fused, plain), strict=True):
+            optimizer.zero_grad()
+            model(x).square().mean().backward()
+            optimizer.step()
+    for a, b in zip(models[0].parameters(), models[1].parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(models[0].in_proj.weight, start)
 
 
 def test_warmup_cosine_schedule_by_hand() -> None:

@@ -139,6 +139,17 @@ def softmax_cross_entropy(
     ``grad`` ``(M, C)`` its gradient in the scores.
     """
 
+def lookup_grad(
+    indices: NDArray[np.int64],
+    grad: NDArray[np.float32],
+    rows: int,
+    threads: int | None = None,
+) -> NDArray[np.float32]:
+    """Gradient ``(rows, W)`` of the table of the lookup ``out = table[indices]``, given
+    ``grad = d out`` of shape ``indices.shape + (W,)``: the gradient rows summed per index.
+    Every index must lie in ``0..rows``.
+    """
+
 def softmax_rows(scores: NDArray[np.float32], threads: int | None = None) -> NDArray[np.float32]:
     """The softmax over the last axis of ``scores`` ``(..., C)``."""
 

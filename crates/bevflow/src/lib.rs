@@ -28,6 +28,7 @@ pub mod heightmap;
 pub mod homography;
 pub mod image;
 pub mod instances;
+pub mod lookup;
 pub mod matching;
 pub mod ransac;
 pub mod refine;

@@ -34,6 +34,7 @@ from fsfnet.labels import (
 from fsfnet.losses import cross_entropy, lovasz_softmax_flat
 from fsfnet.models.mamba import ResidualMamba
 from fsfnet.models.quantizer import VectorQuantizer
+from fsfnet.models.table_lookup import lookup
 
 # Voxel share of each label in Occ3D-nuScenes; the logits start at their log, so training
 # starts at the prior.
@@ -199,7 +200,7 @@ class Tokenizer(nn.Module):
         """Pre-quantization features ``(b, t, h, w, c)``: encoder, then temporal Mamba."""
         self._check_frames(frames)
         batch, steps, x, y, z = frames.shape
-        emb = self.embed(frames)  # (b, t, x, y, z, e)
+        emb = lookup(frames, self.embed.weight)  # (b, t, x, y, z, e)
         maps = emb.reshape(batch * steps, x, y, z * self.cfg.class_dim).permute(0, 3, 1, 2)
         feats = self.encoder(maps)  # (b t, c, h, w)
         _, c, h, w = feats.shape
@@ -243,8 +244,10 @@ class Tokenizer(nn.Module):
         bias = self.class_bias + gain * self.height_bias  # (z, k)
         if self.cfg.class_head == "conv":  # (b, t, x, y, z, k)
             return torch.add(bias, feats, alpha=gain)
-        logits = torch.matmul(feats, self.embed.weight.t())  # (b, t, x, y, z, e) @ (e, k)
-        return torch.add(bias, logits, alpha=gain)
+        # the gain scales the small table, and the bias goes into the product in place: each
+        # full-size operation would write another (b, t, x, y, z, k) tensor
+        table = self.embed.weight.t() * gain if gain != 1.0 else self.embed.weight.t()
+        return torch.matmul(feats, table).add_(bias)  # (b, t, x, y, z, e) @ (e, k)
 
     def _class_weights(self, labels: Tensor) -> Tensor | None:
         """CE weights ``(18,)`` of a batch's labels (``cfg.ce_balance``), or None."""

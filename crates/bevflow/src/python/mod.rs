@@ -22,6 +22,7 @@ use crate::warp::Edge;
 use crate::Grid;
 
 mod fusion;
+mod lookup;
 mod losses;
 mod rows;
 mod scan;
@@ -407,6 +408,7 @@ fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fusion::fusion_forward_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(fusion::fusion_backward_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(losses::softmax_cross_entropy, m)?)?;
+    m.add_function(wrap_pyfunction!(lookup::lookup_grad, m)?)?;
     m.add_function(wrap_pyfunction!(rows::softmax_rows, m)?)?;
     m.add_function(wrap_pyfunction!(rows::argmax_rows, m)?)?;
     m.add_function(wrap_pyfunction!(scan::selective_scan_forward, m)?)?;
