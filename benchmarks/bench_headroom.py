@@ -14,12 +14,22 @@ the two inputs disagree, by VQ-Mamba's confidence: where BEV flow is right more 
 confidence, VQ-Mamba carries nothing there a gate could use. A model whose BEV flow extends
 the band from the grid's edge (``fusion.bev_edge``) is scored against that input as well.
 
+Last, the budget up to the truth's own noise: the demo's test scenes are generated again with
+their label noise off (``border_noise`` and ``flicker`` 0; the same seed gives the same town,
+traffic and poses), and the input is scored when made from the noiseless history (what the
+history's noise costs it) and with the noiseless truth pasted into the columns that hold a
+mover (in the truth or the input) or into all other columns, beside the noiseless truth
+itself, the best any forecast can score against the noisy one. What a paste gains is what a
+perfect forecast of that part would, short of predicting the noise.
+
     python benchmarks/bench_headroom.py --demo fsfnet-demo        # after `fsfnet demo`
 """
 
 from __future__ import annotations
 
 import argparse
+import re
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +39,7 @@ import torch
 
 from bench_unseen import markdown, score
 from fsfnet.data.occ3d import OccWindows
+from fsfnet.data.synth import generate
 from fsfnet.ego_motion import past_ego_motion
 from fsfnet.evaluate.methods import BEVFlow, Method, Prediction, build_method, input_baseline
 from fsfnet.models.fsfnet import FSFNet
@@ -127,6 +138,65 @@ def disagreements(model: FSFNet, windows: Any) -> dict[str, str]:
     return tables
 
 
+MOVABLE = np.array([2, 3, 4, 5, 6, 7, 9, 10])  # bicycle .. truck: what the traffic draws
+
+
+class FromTwin:
+    """A forecast built from the noiseless twin of each window: ``part`` "truth" is the twin's
+    future itself; "history" the ``given`` forecast made from the twin's history; "movers" /
+    "rest" paste the twin's future into the ``given`` forecast in the columns that hold a
+    movable class (in the twin's future or the forecast) / in all other columns. Reads the
+    twin windows in the order :func:`bench_unseen.score` visits them (every other one)."""
+
+    def __init__(self, name: str, twin: Any, given: Method, part: str) -> None:
+        self.name, self.twin, self.given, self.part = name, twin, given, part
+        self.index = 0
+
+    def predict(self, batch: dict[str, Any]) -> Prediction:
+        twin = self.twin[self.index]
+        self.index += 2
+        truth = twin["future"][None]  # (1, F, X, Y, Z)
+        if self.part == "truth":
+            return Prediction(labels=truth)
+        if self.part == "history":
+            arrays = {k: v[None] for k, v in twin.items() if isinstance(v, np.ndarray)}
+            return self.given.predict(arrays)
+        labels = self.given.predict(batch).labels
+        movers = (np.isin(truth, MOVABLE) | np.isin(labels, MOVABLE)).any(-1, keepdims=True)
+        pasted = movers if self.part == "movers" else ~movers
+        return Prediction(labels=np.where(pasted, truth, labels))
+
+
+def noise_budget(demo: Path, windows: Any, given: Method) -> str:
+    """The table of the noiseless truth and the pastes (see the module's docstring)."""
+    marker = (demo / "data" / "demo-dataset.txt").read_text()
+    settings = dict(re.findall(r"(\w+)=(\[[^\]]*\]|\S+)", marker))
+    grid = tuple(int(v) for v in re.findall(r"\d+", settings["grid"]))
+    counts = {k: int(settings[k]) for k in ("train", "val", "test", "frames", "seed")}
+    with tempfile.TemporaryDirectory() as folder:
+        generate(
+            folder,
+            scenes=counts["train"] + counts["val"] + counts["test"],
+            frames=counts["frames"],
+            seed=counts["seed"],
+            grid=grid,  # type: ignore[arg-type]
+            split_val=counts["val"],
+            split_test=counts["test"],
+            progress=False,
+            border_noise=0.0,
+            flicker=0.0,
+        )
+        twin = OccWindows(folder, "test", windows.history, windows.future, grid=grid)
+        methods: list[Method] = [
+            given,
+            FromTwin("the truth without its label noise", twin, given, "truth"),
+            FromTwin("the input, made from the history without noise", twin, given, "history"),
+            FromTwin("the input, movers' columns from that truth", twin, given, "movers"),
+            FromTwin("the input, all other columns from that truth", twin, given, "rest"),
+        ]
+        return markdown(score(windows, methods), horizons=(1, 4))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demo", type=Path, required=True, help="output folder of fsfnet demo")
@@ -165,6 +235,8 @@ def main() -> None:
     print(tables["covered"])
     print("\nThe same in the band entering the grid (BEV flow's guess there: its edge):\n")
     print(tables["band"])
+    print("\nUp to the truth's own noise (the test scenes generated again without it):\n")
+    print(noise_budget(args.demo, windows, build_method(reads)))
     print(f"\n({time.perf_counter() - started:.0f} s)")
 
 
