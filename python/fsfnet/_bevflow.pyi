@@ -21,6 +21,7 @@ __all__ = [
     "fusion_backward_voxels",
     "fusion_forward_voxels",
     "height_map",
+    "lookup_grad",
     "selective_scan_backward",
     "selective_scan_forward",
     "softmax_cross_entropy",
