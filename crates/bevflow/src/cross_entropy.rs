@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::error::{filled_vec, InputError, Result};
+use crate::error::{filled_vec, indices_below, InputError, Result};
 use crate::rows::{row_max, row_sum};
 use crate::simd::vectorized;
 use crate::vmath;
@@ -108,17 +108,9 @@ fn classes_of(len: usize, rows: usize) -> Result<usize> {
 
 /// The labels as indices, each checked to be a class.
 fn targets(labels: &[i64], classes: usize) -> Result<Vec<usize>> {
-    labels
-        .iter()
-        .enumerate()
-        .map(|(row, &label)| match usize::try_from(label) {
-            Ok(t) if t < classes => Ok(t),
-            _ => Err(InputError::new(
-                "labels",
-                format!("label {label} at row {row} is not a class of 0..{classes}"),
-            )),
-        })
-        .collect()
+    indices_below("labels", labels, classes, |label, row| {
+        format!("label {label} at row {row} is not a class of 0..{classes}")
+    })
 }
 
 /// One block of rows: writes the gradient into `out` and returns the block's summed

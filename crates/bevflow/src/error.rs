@@ -53,6 +53,24 @@ pub fn filled_vec<T: Clone>(
     Ok(out)
 }
 
+/// `values` as indices, each checked to lie in `0..bound`; the first that does not gives an
+/// error naming `argument`, with the message `explain(value, position)`.
+pub fn indices_below(
+    argument: &'static str,
+    values: &[i64],
+    bound: usize,
+    explain: impl Fn(i64, usize) -> String,
+) -> Result<Vec<usize>> {
+    values
+        .iter()
+        .enumerate()
+        .map(|(position, &value)| match usize::try_from(value) {
+            Ok(index) if index < bound => Ok(index),
+            _ => Err(InputError::new(argument, explain(value, position))),
+        })
+        .collect()
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {

@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 
-use crate::error::{filled_vec, InputError, Result};
+use crate::error::{filled_vec, indices_below, InputError, Result};
 
 /// Gradient rows per task: each task sums into its own copy of the table.
 const BLOCK_ROWS: usize = 16_384;
@@ -31,17 +31,9 @@ pub fn lookup_grad(
             ),
         ));
     }
-    let targets: Vec<usize> = indices
-        .iter()
-        .enumerate()
-        .map(|(m, &index)| match usize::try_from(index) {
-            Ok(row) if row < rows => Ok(row),
-            _ => Err(InputError::new(
-                "indices",
-                format!("index {index} at position {m} is not a row of 0..{rows}"),
-            )),
-        })
-        .collect::<Result<_>>()?;
+    let targets = indices_below("indices", indices, rows, |index, m| {
+        format!("index {index} at position {m} is not a row of 0..{rows}")
+    })?;
     let size = rows.checked_mul(width);
     let mut table = filled_vec("table", size, 0.0_f32)?;
     if width == 0 {
