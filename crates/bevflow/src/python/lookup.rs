@@ -29,8 +29,7 @@ pub(crate) fn lookup_grad<'py>(
         return Err(input_error(
             "grad",
             format!(
-                "expected shape {:?} + (W,) for indices of shape {:?}, got {:?}",
-                indices.shape(),
+                "expected the indices' shape {:?} and one more axis (W), got {:?}",
                 indices.shape(),
                 grad.shape()
             ),
