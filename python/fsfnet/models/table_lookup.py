@@ -1,9 +1,9 @@
 """Table lookups (``F.embedding``) whose gradient, on a CPU, is one engine pass.
 
 Torch's CPU backward of an embedding sorts the indices before it sums the gradient rows of
-each; the tokenizer looks up its 18-row class table once per voxel (1.3 M indices a step at
-the demo's shapes), and that sort cost more than the step's convolutions' backward (28 ms of
-a 290 ms step, measured with ``torch.profiler``). ``_bevflow.lookup_grad`` adds every row
+each; the tokenizer looks up its 18-row class table once per voxel (163 840 indices a step
+at the demo's shapes), and that sort cost more than the step's convolutions' backward (28 ms
+of a 290 ms step, measured with ``torch.profiler``). ``_bevflow.lookup_grad`` adds every row
 into its table row in one pass instead.
 """
 
