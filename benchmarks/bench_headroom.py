@@ -9,9 +9,10 @@ the demo's checkpoint it adds VQ-Mamba, FSF-Net and an oracle of the two inputs 
 takes VQ-Mamba's label where that is right, else BEV flow's: the best a per-voxel gate could
 do) and the decoded true future codes (the best a code predictor could do with this
 tokenizer), every score split into the band entering the grid and the rest (as
-``bench_unseen.py``), and, in the columns BEV flow saw and in the band, who is right where
-the two inputs disagree, by VQ-Mamba's confidence: where BEV flow is right more often at every
-confidence, VQ-Mamba carries nothing there a gate could use. A model whose BEV flow extends
+``bench_unseen.py``), the IoU per class of the input, VQ-Mamba and that ceiling, and, in
+the columns BEV flow saw and in the band, who is right where the two inputs disagree, by
+VQ-Mamba's confidence: where BEV flow is right more often at every confidence, VQ-Mamba
+carries nothing there a gate could use. A model whose BEV flow extends
 the band from the grid's edge (``fusion.bev_edge``) is scored against that input as well.
 
 Last, the budget up to the truth's own noise: the demo's test scenes are generated again with
@@ -41,7 +42,14 @@ from bench_unseen import markdown, score
 from fsfnet.data.occ3d import OccWindows
 from fsfnet.data.synth import generate
 from fsfnet.ego_motion import past_ego_motion
-from fsfnet.evaluate.methods import BEVFlow, Method, Prediction, build_method, input_baseline
+from fsfnet.evaluate.methods import (
+    BEVFlow,
+    Method,
+    Prediction,
+    build_method,
+    display_name,
+    input_baseline,
+)
 from fsfnet.models.fsfnet import FSFNet
 
 CONFIDENCE_BINS = (0.0, 0.5, 0.7, 0.9, 1.0)
@@ -197,6 +205,23 @@ def noise_budget(demo: Path, windows: Any, given: Method) -> str:
         return markdown(score(windows, methods), horizons=(1, 4))
 
 
+def per_class(
+    scores: dict[str, dict[str, Any]], names: list[str], horizons: tuple[int, ...]
+) -> str:
+    """Per semantic class, the IoU of each of ``names`` at ``horizons`` (all voxels); classes
+    absent from the truth (100 under the OccWorld protocol) are left out."""
+    reports = {n: scores[n]["all"].compute().horizons for n in names}
+    head = " | ".join(f"{display_name(n)}, Next-{'/'.join(map(str, horizons))}" for n in names)
+    lines = [f"| class | {head} |", "|---" * (1 + len(names)) + "|"]
+    for c in reports[names[0]][0].per_class:
+        values = [[reports[n][h - 1].per_class[c] for h in horizons] for n in names]
+        if all(v == 100.0 for row in values for v in row):
+            continue
+        cells = [" / ".join(f"{v or 0:.1f}" for v in row) for row in values]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demo", type=Path, required=True, help="output folder of fsfnet demo")
@@ -230,6 +255,8 @@ def main() -> None:
     scores = score(windows, methods)
     print(f"{(len(windows) + 1) // 2} test windows of {args.demo}, FSF-Net reads {reads}\n")
     print(markdown(scores, horizons=(1, 4)))
+    print("\nIoU per class (classes the test scenes hold):\n")
+    print(per_class(scores, [reads, "vq-mamba", TokenizerCeiling.name], (1, 4)))
     tables = disagreements(model, windows)
     print("\nIn the columns BEV flow saw, where VQ-Mamba's label differs from the BEV input's:\n")
     print(tables["covered"])
