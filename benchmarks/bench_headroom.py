@@ -29,7 +29,6 @@ perfect forecast of that part would, short of predicting the noise.
 from __future__ import annotations
 
 import argparse
-import re
 import tempfile
 import time
 from pathlib import Path
@@ -41,6 +40,7 @@ import torch
 from bench_unseen import markdown, score
 from fsfnet.data.occ3d import OccWindows
 from fsfnet.data.synth import generate
+from fsfnet.demo import dataset_settings
 from fsfnet.ego_motion import past_ego_motion
 from fsfnet.evaluate.methods import (
     BEVFlow,
@@ -50,6 +50,7 @@ from fsfnet.evaluate.methods import (
     display_name,
     input_baseline,
 )
+from fsfnet.labels import MOVABLE_CLASSES
 from fsfnet.models.fsfnet import FSFNet
 
 CONFIDENCE_BINS = (0.0, 0.5, 0.7, 0.9, 1.0)
@@ -146,9 +147,6 @@ def disagreements(model: FSFNet, windows: Any) -> dict[str, str]:
     return tables
 
 
-MOVABLE = np.array([2, 3, 4, 5, 6, 7, 9, 10])  # bicycle .. truck: what the traffic draws
-
-
 class FromTwin:
     """A forecast built from the noiseless twin of each window: ``part`` "truth" is the twin's
     future itself; "history" the ``given`` forecast made from the twin's history; "movers" /
@@ -170,26 +168,26 @@ class FromTwin:
             arrays = {k: v[None] for k, v in twin.items() if isinstance(v, np.ndarray)}
             return self.given.predict(arrays)
         labels = self.given.predict(batch).labels
-        movers = (np.isin(truth, MOVABLE) | np.isin(labels, MOVABLE)).any(-1, keepdims=True)
+        movers = (np.isin(truth, MOVABLE_CLASSES) | np.isin(labels, MOVABLE_CLASSES)).any(
+            -1, keepdims=True
+        )
         pasted = movers if self.part == "movers" else ~movers
         return Prediction(labels=np.where(pasted, truth, labels))
 
 
 def noise_budget(demo: Path, windows: Any, given: Method) -> str:
     """The table of the noiseless truth and the pastes (see the module's docstring)."""
-    marker = (demo / "data" / "demo-dataset.txt").read_text()
-    settings = dict(re.findall(r"(\w+)=(\[[^\]]*\]|\S+)", marker))
-    grid = tuple(int(v) for v in re.findall(r"\d+", settings["grid"]))
-    counts = {k: int(settings[k]) for k in ("train", "val", "test", "frames", "seed")}
+    settings = dataset_settings(demo / "data")
+    grid = settings["grid"]
     with tempfile.TemporaryDirectory() as folder:
         generate(
             folder,
-            scenes=counts["train"] + counts["val"] + counts["test"],
-            frames=counts["frames"],
-            seed=counts["seed"],
-            grid=grid,  # type: ignore[arg-type]
-            split_val=counts["val"],
-            split_test=counts["test"],
+            scenes=settings["train"] + settings["val"] + settings["test"],
+            frames=settings["frames"],
+            seed=settings["seed"],
+            grid=grid,
+            split_val=settings["val"],
+            split_test=settings["test"],
             progress=False,
             border_noise=0.0,
             flicker=0.0,

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fsfnet.cli import build_parser, main
-from fsfnet.demo import _ensure_data
+from fsfnet.demo import _ensure_data, dataset_settings
 
 GRID = (32, 32, 16)
 
@@ -68,6 +68,12 @@ def test_demo_writes_table_results_and_pictures(
     parsed = build_parser().parse_args(args)
     assert _ensure_data(out / "data", GRID, parsed) == out / "data"
     assert (out / "data" / "demo-dataset.txt").stat().st_mtime_ns == stamp
+    assert dataset_settings(out / "data") == {
+        "grid": GRID,
+        **{k: getattr(parsed, f"{k}_scenes") for k in ("train", "val", "test")},
+        "frames": parsed.frames,
+        "seed": parsed.seed,
+    }
     assert "generating" not in capsys.readouterr().out
 
 

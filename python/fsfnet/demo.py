@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -244,11 +245,26 @@ def _config(args: argparse.Namespace) -> FSFNetConfig:
     return dataclasses.replace(tiny, data=data, train=train).override(list(args.overrides))
 
 
+DATASET_MARKER = "demo-dataset.txt"  # the settings of a complete demo dataset, one line
+
+
+def dataset_settings(root: Path) -> dict[str, Any]:
+    """The settings a demo generated its dataset in ``root`` with: ``grid`` (a tuple) and the
+    ints ``train``, ``val``, ``test`` (scene counts), ``frames`` and ``seed``."""
+    line = (root / DATASET_MARKER).read_text()
+    fields = dict(re.findall(r"(\w+)=(\[[^\]]*\]|\S+)", line))  # grid=[64, 64, 16] train=8 ...
+    settings: dict[str, Any] = {
+        name: int(fields[name]) for name in ("train", "val", "test", "frames", "seed")
+    }
+    settings["grid"] = tuple(int(v) for v in re.findall(r"\d+", fields["grid"]))
+    return settings
+
+
 def _ensure_data(root: Path, grid: tuple[int, int, int], args: argparse.Namespace) -> Path:
     """The synthetic dataset in ``root``, generated unless a complete one is already there."""
     from fsfnet.data.synth import generate
 
-    marker = root / "demo-dataset.txt"
+    marker = root / DATASET_MARKER
     wanted = (
         f"grid={list(grid)} train={args.train_scenes} val={args.val_scenes} "
         f"test={args.test_scenes} "

@@ -39,6 +39,7 @@ def lookup(indices: Tensor, table: Tensor) -> Tensor:
 class _Lookup(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, indices: Tensor, table: Tensor) -> Tensor:
+        indices = indices.contiguous()  # once: the lookup and the backward read the same copy
         ctx.save_for_backward(indices)
         ctx.rows = table.shape[0]
         return F.embedding(indices, table)
@@ -48,7 +49,7 @@ class _Lookup(torch.autograd.Function):
     def backward(ctx: Any, grad: Tensor) -> tuple[None, Tensor]:
         (indices,) = ctx.saved_tensors
         table = _bevflow.lookup_grad(
-            indices.contiguous().numpy(),
+            indices.numpy(),
             grad.float().contiguous().numpy(),
             ctx.rows,
             threads=torch.get_num_threads(),
