@@ -192,13 +192,31 @@ def test_auto_dispatch_and_errors() -> None:
         selective_scan(u, delta, A[:2], B, C)
 
 
+def test_the_engine_scan_without_the_last_state_gives_the_same_output() -> None:
+    from fsfnet import _bevflow
+
+    rng = np.random.default_rng(3)
+    u, delta, z = (rng.normal(size=(40, 4, 24)).astype(np.float32) for _ in range(3))
+    A = -rng.uniform(0.5, 2.0, size=(24, 8)).astype(np.float32)
+    B, C = (rng.normal(size=(40, 4, 1, 8)).astype(np.float32) for _ in range(2))
+    for threads in (1, 2):
+        y, last = _bevflow.selective_scan_forward(
+            u, delta, A, B, C, z=z, delta_softplus=True, threads=threads
+        )
+        alone, none = _bevflow.selective_scan_forward(
+            u, delta, A, B, C, z=z, delta_softplus=True, return_last_state=False, threads=threads
+        )
+        assert none is None and last is not None
+        np.testing.assert_array_equal(alone, y)
+
+
 def test_the_engine_scan_names_a_bad_argument() -> None:
     from fsfnet import _bevflow
 
     u = np.zeros((2, 5, 3), np.float32)  # (B, L, D)
     A, BC = -np.ones((3, 4), np.float32), np.zeros((2, 5, 1, 4), np.float32)
     y, last = _bevflow.selective_scan_forward(u, u, A, BC, BC)
-    assert y.shape == (2, 5, 3) and last.shape == (2, 3, 4)
+    assert y.shape == (2, 5, 3) and last is not None and last.shape == (2, 3, 4)
     with pytest.raises(InputError, match="A: expected"):
         _bevflow.selective_scan_forward(u, u, A[:2], BC, BC)
     with pytest.raises(InputError, match="u: expected a float32 array"):

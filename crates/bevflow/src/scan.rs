@@ -542,8 +542,9 @@ fn forward_block<const N: usize>(
     }
 }
 
-/// Forward scan: `y` `(B, L, D)` and, when given, the last state `(B, D, N)`. Batch
-/// elements run in parallel on the current rayon pool when `parallel`.
+/// Forward scan: `y` `(B, L, D)` and, when given, the last state `(B, D, N)` (a caller that
+/// does not want it saves its writes: a quarter of the work on sequences of a few steps).
+/// Batch elements run in parallel on the current rayon pool when `parallel`.
 pub fn scan_forward(
     inputs: &ScanInputs<'_>,
     parallel: bool,
@@ -553,59 +554,61 @@ pub fn scan_forward(
     inputs.check()?;
     let s = inputs.shape;
     s.check(&[("y", y.len())])?;
-    let mut unused: Vec<f32>;
-    let last = match last_state {
-        Some(last) => {
-            s.check(&[("last_state", last.len())])?;
-            last
-        }
-        None => {
-            unused = filled_vec("u", s.expected_len("last_state"), 0.0f32)?;
-            &mut unused[..]
-        }
-    };
+    if let Some(last) = &last_state {
+        s.check(&[("last_state", last.len())])?;
+    }
     let steps = steps(inputs, false, parallel)?;
-    by_state_size!(s.state, forward_batches(inputs, &steps, parallel, y, last));
+    by_state_size!(
+        s.state,
+        forward_batches(inputs, &steps, parallel, y, last_state)
+    );
     Ok(())
 }
+
+/// The rows of `y` and the states of `last` (when given) of one task's batch elements.
+type ForwardTask<'a> = (&'a mut [f32], Option<&'a mut [f32]>);
 
 fn forward_batches<const N: usize>(
     inputs: &ScanInputs<'_>,
     steps: &Steps,
     parallel: bool,
     y: &mut [f32],
-    last: &mut [f32],
+    last: Option<&mut [f32]>,
 ) {
     let s = inputs.shape;
     let blocks = blocks(inputs);
     let per_task = batches_per_task(s);
-    let work = |(task, (y, last)): (usize, (&mut [f32], &mut [f32]))| {
+    let work = |(task, (y, mut last)): (usize, ForwardTask<'_>)| {
         let mut blocks = blocks.clone();
         let mut x = vec![[0.0; W]; s.state];
-        let batches = y
-            .chunks_mut(s.len * s.dim)
-            .zip(last.chunks_mut(s.dim * s.state));
-        for (i, (y, last)) in batches.enumerate() {
+        for (i, y) in y.chunks_mut(s.len * s.dim).enumerate() {
             for block in &mut blocks {
                 block.batch = task * per_task + i;
                 vectorized(
                     #[inline(always)]
                     || forward_block::<N>(inputs, steps, block, &mut x, Some(&mut *y), None),
                 );
-                for w in 0..block.valid {
-                    for (n, x) in x.iter().enumerate() {
-                        last[(block.d0 + w) * s.state + n] = x[w];
+                if let Some(last) = last.as_deref_mut() {
+                    let last = &mut last[i * s.dim * s.state..];
+                    for w in 0..block.valid {
+                        for (n, x) in x.iter().enumerate() {
+                            last[(block.d0 + w) * s.state + n] = x[w];
+                        }
                     }
                 }
             }
         }
     };
     let (rows, states) = (per_task * s.len * s.dim, per_task * s.dim * s.state);
+    let lasts: Vec<Option<&mut [f32]>> = match last {
+        Some(last) => last.chunks_mut(states).map(Some).collect(),
+        None => (0..y.len().div_ceil(rows)).map(|_| None).collect(),
+    };
     if parallel {
-        let tasks = y.par_chunks_mut(rows).zip(last.par_chunks_mut(states));
+        let tasks = y.par_chunks_mut(rows).zip(lasts);
         tasks.enumerate().for_each(work);
     } else {
-        let tasks = y.chunks_mut(rows).zip(last.chunks_mut(states));
+        let tasks = y.chunks_mut(rows).zip(lasts);
         tasks.enumerate().for_each(work);
     }
 }
@@ -807,7 +810,14 @@ fn backward_batches<const N: usize>(
     let task = |(task, (gu, gd, gz, gb, gc)): (usize, TaskSlices<'_>)| -> ChannelSums {
         let mut blocks = blocks.clone();
         let mut scratch = Scratch::new(s);
-        let mut sums = (vec![0.0; states], vec![0.0; s.dim], vec![0.0; s.dim]);
+        // each block's per-channel sums over the task's batch elements, kept as lanes
+        let mut channels: Vec<ChannelGrads> = (0..blocks.len())
+            .map(|_| ChannelGrads {
+                a: vec![[0.0; W]; s.state],
+                d_skip: [0.0; W],
+                bias: [0.0; W],
+            })
+            .collect();
         let batches = gu.chunks_mut(rows).zip(gd.chunks_mut(rows));
         let batches = batches.zip(gb.chunks_mut(bc_len).zip(gc.chunks_mut(bc_len)));
         for (i, ((gu, gd), (gb, gc))) in batches.enumerate() {
@@ -822,12 +832,7 @@ fn backward_batches<const N: usize>(
                     scratch.to_b.fill([0.0; W]);
                     scratch.to_c.fill([0.0; W]);
                 }
-                let mut channel = ChannelGrads {
-                    a: vec![[0.0; W]; s.state],
-                    d_skip: [0.0; W],
-                    bias: [0.0; W],
-                };
-                let block = &blocks[index];
+                let (block, channel) = (&blocks[index], &mut channels[index]);
                 vectorized(
                     #[inline(always)]
                     || {
@@ -839,19 +844,11 @@ fn backward_batches<const N: usize>(
                             block,
                             outer,
                             &mut scratch,
-                            &mut channel,
+                            channel,
                             row_grads,
                         )
                     },
                 );
-                for w in 0..block.valid {
-                    let d = block.d0 + w;
-                    for (n, g) in channel.a.iter().enumerate() {
-                        sums.0[d * s.state + n] += g[w];
-                    }
-                    sums.1[d] += channel.d_skip[w];
-                    sums.2[d] += channel.bias[w];
-                }
                 let group_done = blocks
                     .get(index + 1)
                     .is_none_or(|next| next.group != block.group);
@@ -864,6 +861,17 @@ fn backward_batches<const N: usize>(
                         }
                     }
                 }
+            }
+        }
+        let mut sums = (vec![0.0; states], vec![0.0; s.dim], vec![0.0; s.dim]);
+        for (block, channel) in blocks.iter().zip(&channels) {
+            for w in 0..block.valid {
+                let d = block.d0 + w;
+                for (n, g) in channel.a.iter().enumerate() {
+                    sums.0[d * s.state + n] = g[w];
+                }
+                sums.1[d] = channel.d_skip[w];
+                sums.2[d] = channel.bias[w];
             }
         }
         sums
@@ -1054,6 +1062,22 @@ mod tests {
                     assert_close(&found_y, &y, 2e-5, "y");
                     assert_close(&found_last, &last, 2e-5, "last state");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn forward_without_the_last_state_gives_the_same_output() {
+        // many short sequences (several batch elements per task) and a few long ones
+        for shape in [(300, 20, 4, 8, 1), (3, 40, 17, 16, 2)] {
+            let k = case(shape, true);
+            for parallel in [false, true] {
+                let (with_last, _) = run(&k, parallel);
+                let mut y = vec![0.0; k.shape.expected_len("y").unwrap()];
+                with_inputs(&k, |inputs| {
+                    scan_forward(inputs, parallel, &mut y, None).unwrap()
+                });
+                assert_eq!(y, with_last);
             }
         }
     }

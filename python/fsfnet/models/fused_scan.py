@@ -32,11 +32,15 @@ def fused_scan(
     z: Tensor | None,
     delta_bias: Tensor | None,
     delta_softplus: bool,
-) -> tuple[Tensor, Tensor]:
+    return_last_state: bool = True,
+) -> tuple[Tensor, Tensor | None]:
     """``(y, last_state)`` of float32 CPU tensors: ``u``, ``delta``, ``z`` ``(b, l, d)``,
     ``A`` ``(d, n)``, ``B``, ``C`` ``(b, l, g, n)``, ``D``, ``delta_bias`` ``(d,)``; ``y``
-    ``(b, l, d)``, the last state ``(b, d, n)``."""
-    y, last = _FusedScan.apply(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    ``(b, l, d)``, the last state ``(b, d, n)`` (None unless ``return_last_state``: the
+    engine then does not write it)."""
+    y, last = _FusedScan.apply(
+        u, delta, A, B, C, D, z, delta_bias, delta_softplus, return_last_state
+    )
     return y, last
 
 
@@ -72,7 +76,8 @@ class _FusedScan(torch.autograd.Function):
         z: Tensor | None,
         delta_bias: Tensor | None,
         delta_softplus: bool,
-    ) -> tuple[Tensor, Tensor]:
+        return_last_state: bool,
+    ) -> tuple[Tensor, Tensor | None]:
         y, last = _bevflow.selective_scan_forward(
             _array(u),
             _array(delta),
@@ -83,12 +88,13 @@ class _FusedScan(torch.autograd.Function):
             z=_optional(z),
             delta_bias=_optional(delta_bias),
             delta_softplus=delta_softplus,
+            return_last_state=return_last_state,
             threads=torch.get_num_threads(),
         )
         ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias)
         ctx.delta_softplus = delta_softplus
         ctx.set_materialize_grads(False)
-        return torch.from_numpy(y), torch.from_numpy(last)
+        return torch.from_numpy(y), None if last is None else torch.from_numpy(last)
 
     @staticmethod
     def backward(ctx: Any, grad_y: Tensor | None, grad_last: Tensor | None) -> tuple[Any, ...]:
@@ -111,4 +117,4 @@ class _FusedScan(torch.autograd.Function):
         )
         grads: list[Tensor | None] = [torch.from_numpy(g) for g in required]
         grads += [None if g is None else torch.from_numpy(g) for g in optional]
-        return (*grads, None)
+        return (*grads, None, None)

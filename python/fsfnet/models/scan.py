@@ -131,9 +131,10 @@ def selective_scan(
             None if z is None else z.transpose(1, 2),
             delta_bias,
             delta_softplus,
+            return_last_state,
         )
         y = y.transpose(1, 2).to(dtype)  # (b, d, l)
-        return (y, last) if return_last_state else y
+        return y if last is None else (y, last)  # the last state exactly when asked for
     u, delta = u.float(), _step_sizes(delta, delta_bias, delta_softplus)
     # Time-major layout so that every step touches one contiguous (b * d * n) slice.
     delta_t = delta.permute(2, 0, 1).unsqueeze(-1)  # (l, b, d, 1)

@@ -74,11 +74,15 @@ fn parallel(threads: Option<usize>) -> PyResult<bool> {
     Ok(threads.is_some_and(|n| n > 1))
 }
 
-type Forward<'py> = (Bound<'py, PyArrayDyn<f32>>, Bound<'py, PyArrayDyn<f32>>);
+type Forward<'py> = (
+    Bound<'py, PyArrayDyn<f32>>,
+    Option<Bound<'py, PyArrayDyn<f32>>>,
+);
 
-/// `y` `(B, L, D)` of the scan and its last state `(B, D, N)`.
+/// `y` `(B, L, D)` of the scan and its last state `(B, D, N)` (None unless
+/// `return_last_state`).
 #[pyfunction]
-#[pyo3(signature = (u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=false, threads=None))]
+#[pyo3(signature = (u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=false, return_last_state=true, threads=None))]
 #[allow(non_snake_case, clippy::too_many_arguments)]
 pub(crate) fn selective_scan_forward<'py>(
     py: Python<'py>,
@@ -91,6 +95,7 @@ pub(crate) fn selective_scan_forward<'py>(
     z: Option<&Bound<'py, PyAny>>,
     delta_bias: Option<&Bound<'py, PyAny>>,
     delta_softplus: bool,
+    return_last_state: bool,
     threads: Option<usize>,
 ) -> PyResult<Forward<'py>> {
     let arrays = read([u, delta, A, B, C], [D, z, delta_bias], delta_softplus)?;
@@ -98,14 +103,22 @@ pub(crate) fn selective_scan_forward<'py>(
     let (s, inputs) = (arrays.shape, arrays.inputs());
     let (y, last) = detached(py, threads.filter(|_| parallel), || {
         let mut y = crate::error::filled_vec("u", s.expected_len("y"), 0.0)?;
-        let mut last = crate::error::filled_vec("u", s.expected_len("last_state"), 0.0)?;
-        scan_forward(&inputs, parallel, &mut y, Some(&mut last))?;
+        let mut last = match return_last_state {
+            true => Some(crate::error::filled_vec(
+                "u",
+                s.expected_len("last_state"),
+                0.0,
+            )?),
+            false => None,
+        };
+        scan_forward(&inputs, parallel, &mut y, last.as_deref_mut())?;
         Ok((y, last))
     })?;
-    Ok((
-        to_py(py, &s.dims("y"), y)?,
-        to_py(py, &s.dims("last_state"), last)?,
-    ))
+    let last = match last {
+        Some(last) => Some(to_py(py, &s.dims("last_state"), last)?),
+        None => None,
+    };
+    Ok((to_py(py, &s.dims("y"), y)?, last))
 }
 
 type Grad<'py> = Bound<'py, PyArrayDyn<f32>>;
