@@ -1,5 +1,5 @@
-"""Lovasz-softmax against the Lovasz extension computed from its definition; the fused
-cross-entropy against torch's."""
+"""Lovasz-softmax against the Lovasz extension computed from its definition, the engine's
+against torch's; the fused cross-entropy against torch's."""
 
 from __future__ import annotations
 
@@ -12,7 +12,13 @@ import torch.nn.functional as F
 
 from fsfnet import _bevflow
 from fsfnet.errors import InputError
-from fsfnet.losses import cross_entropy, lovasz_grad, lovasz_softmax
+from fsfnet.losses import (
+    cross_entropy,
+    lovasz_grad,
+    lovasz_softmax,
+    lovasz_softmax_flat,
+    lovasz_softmax_torch,
+)
 
 
 def _extension_by_integral(errors: np.ndarray, fg: np.ndarray) -> float:
@@ -88,6 +94,43 @@ def test_all_classes_penalises_an_absent_class_and_shapes_are_checked() -> None:
     assert float(every) == pytest.approx((float(present) + 0.4) / 2, abs=1e-6)
     with pytest.raises(InputError, match="labels"):
         lovasz_softmax(probs, labels[:, :3])
+
+
+@pytest.mark.parametrize("classes", ["present", "all"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_engine_lovasz_equals_torch_in_value_and_gradient(classes: str, threads: int) -> None:
+    gen = torch.Generator().manual_seed(4)
+    logits = torch.randn(700, 18, generator=gen) * 3
+    logits[:50] = 0.0  # rows of equal probabilities: ties in every class
+    labels = torch.randint(0, 12, (700,), generator=gen)  # classes 12..17 absent
+    labels[labels == 5] = 17
+    leaves = [logits.clone().requires_grad_(), logits.clone().requires_grad_()]
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        engine = lovasz_softmax_flat(leaves[0].softmax(1), labels, classes)
+    finally:
+        torch.set_num_threads(before)
+    reference = lovasz_softmax_torch(leaves[1].softmax(1), labels, classes)
+    assert float(engine.detach()) == pytest.approx(float(reference.detach()), abs=1e-6)
+    (2 * engine).backward()
+    (2 * reference).backward()
+    found, expected = leaves[0].grad, leaves[1].grad
+    torch.testing.assert_close(found[50:], expected[50:], rtol=1e-4, atol=1e-7)
+    # tied rows may split their share in any order; its sum is fixed (equal rows: one Jacobian)
+    torch.testing.assert_close(found[:50].sum(0), expected[:50].sum(0), rtol=1e-4, atol=1e-7)
+
+
+def test_engine_lovasz_falls_back_off_its_form_and_names_bad_labels() -> None:
+    gen = torch.Generator().manual_seed(5)
+    probs = torch.rand(40, 4, generator=gen, dtype=torch.float64)
+    labels = torch.randint(0, 4, (40,), generator=gen)
+    double = lovasz_softmax_flat(probs, labels)  # float64: torch's
+    assert double.dtype == torch.float64
+    assert float(double) == pytest.approx(float(lovasz_softmax_flat(probs.float(), labels)))
+    with pytest.raises(InputError, match="label 4 at row 0 is not a class"):
+        lovasz_softmax_flat(probs.float(), torch.full((40,), 4))
+    assert float(lovasz_softmax_flat(torch.zeros(0, 4), torch.zeros(0, dtype=torch.int64))) == 0
 
 
 @pytest.mark.parametrize("weighted", [False, True])

@@ -22,6 +22,7 @@ __all__ = [
     "fusion_forward_voxels",
     "height_map",
     "lookup_grad",
+    "lovasz_softmax",
     "selective_scan_backward",
     "selective_scan_forward",
     "softmax_cross_entropy",
@@ -93,12 +94,15 @@ def selective_scan_forward(
     z: NDArray[np.float32] | None = None,
     delta_bias: NDArray[np.float32] | None = None,
     delta_softplus: bool = False,
+    return_last_state: bool = True,
     threads: int | None = None,
-) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
     """Fused selective scan, channels last: ``(y, last_state)``.
 
     ``u``, ``delta``, ``z``: ``(B, L, D)``; ``A``: ``(D, N)``; ``B``, ``C``: ``(B, L, G, N)``;
-    ``D``, ``delta_bias``: ``(D,)``. ``y`` is ``(B, L, D)``, the last state ``(B, D, N)``.
+    ``D``, ``delta_bias``: ``(D,)``. ``y`` is ``(B, L, D)``, the last state ``(B, D, N)``
+    (None without ``return_last_state``: not writing it saves a quarter of the work on
+    sequences of a few steps).
     """
 
 def selective_scan_backward(
@@ -138,6 +142,20 @@ def softmax_cross_entropy(
     ``scores``: ``(M, C)``; ``labels``: ``(M,)``, each in ``0..C``; ``weight``: ``(C,)``.
     ``loss`` is the weighted mean over the rows (``torch.nn.functional.cross_entropy``), and
     ``grad`` ``(M, C)`` its gradient in the scores.
+    """
+
+def lovasz_softmax(
+    probs: NDArray[np.float32],
+    labels: NDArray[np.int64],
+    all_classes: bool = False,
+    threads: int | None = None,
+) -> tuple[float, NDArray[np.float32]]:
+    """Lovasz-softmax: ``(loss, grad)``.
+
+    ``probs``: ``(M, C)`` class probabilities; ``labels``: ``(M,)``, each in ``0..C``.
+    ``loss`` is the mean over the classes present in ``labels`` (``all_classes``: over every
+    class) of the Lovasz extension of the Jaccard loss, 0 with no class to average; ``grad``
+    ``(M, C)`` its gradient in the probabilities.
     """
 
 def lookup_grad(

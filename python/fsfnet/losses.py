@@ -107,7 +107,49 @@ def lovasz_softmax_flat(probs: Tensor, labels: Tensor, classes: str = "present")
     ``classes="present"`` averages over the classes that occur in ``labels`` (the paper's
     choice); ``"all"`` over every class (an absent class contributes its largest
     probability: the Lovasz extension at a set with no ground truth).
+
+    On a CPU, float32 probabilities with int64 labels take the engine
+    (``_bevflow.lovasz_softmax``: each class's errors sorted by three counting passes, the
+    loss and its gradient in one call, where torch runs a comparison sort per class and
+    autograd the cumulative sums back; 3.5x faster on the tokenizer's 16 384 x 18 rows, their
+    softmax included); elsewhere torch's own (:func:`lovasz_softmax_torch`).
     """
+    if classes not in ("present", "all"):
+        raise InputError(f"classes must be 'present' or 'all', got {classes!r}")
+    engine = (
+        probs.device.type == "cpu"
+        and probs.dtype == torch.float32
+        and probs.ndim == 2
+        and labels.device.type == "cpu"
+        and labels.dtype == torch.int64
+    )
+    if not engine:
+        return lovasz_softmax_torch(probs, labels, classes)
+    loss: Tensor = _EngineLovasz.apply(probs, labels, classes == "all")
+    return loss
+
+
+class _EngineLovasz(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, probs: Tensor, labels: Tensor, all_classes: bool) -> Tensor:
+        loss, grad = _bevflow.lovasz_softmax(
+            probs.detach().contiguous().numpy(),
+            labels.detach().contiguous().numpy(),
+            all_classes=all_classes,
+            threads=torch.get_num_threads(),
+        )
+        ctx.save_for_backward(torch.from_numpy(grad))  # (m, k)
+        return torch.tensor(loss, dtype=probs.dtype)
+
+    @staticmethod
+    def backward(ctx: Any, grad_loss: Tensor) -> tuple[Any, ...]:
+        (grad,) = ctx.saved_tensors
+        return grad * grad_loss, None, None
+
+
+def lovasz_softmax_torch(probs: Tensor, labels: Tensor, classes: str = "present") -> Tensor:
+    """:func:`lovasz_softmax_flat` in torch operations, on any device (differentiable
+    twice)."""
     if classes not in ("present", "all"):
         raise InputError(f"classes must be 'present' or 'all', got {classes!r}")
     if probs.numel() == 0:

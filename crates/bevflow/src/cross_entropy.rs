@@ -65,30 +65,6 @@ pub fn softmax_cross_entropy(
     })
 }
 
-/// Checks the shapes of an array call: `scores` `(M, C)` with `C >= 1`, `labels` `(M,)`.
-pub fn check_shapes(scores: &[usize], labels: &[usize]) -> Result<()> {
-    let rows = match *scores {
-        [rows, classes] if classes >= 1 => rows,
-        _ => {
-            return Err(InputError::new(
-                "scores",
-                format!("expected (M, C) scores with C >= 1, got shape {scores:?}"),
-            ))
-        }
-    };
-    match *labels {
-        [n] if n == rows => Ok(()),
-        [_] => Err(InputError::new(
-            "labels",
-            format!("expected one label per row of scores {scores:?}, got shape {labels:?}"),
-        )),
-        _ => Err(InputError::new(
-            "labels",
-            format!("expected a (M,) array, got shape {labels:?}"),
-        )),
-    }
-}
-
 /// Classes per row of `len` scores over `rows` rows.
 fn classes_of(len: usize, rows: usize) -> Result<usize> {
     if rows == 0 {
@@ -227,29 +203,6 @@ mod tests {
         assert!((got.loss - (1e4 + 0.313_261_7) / 2.0).abs() < 1e-2);
         for (g, r) in got.grad.iter().zip(&grad) {
             assert!((f64::from(*g) - r).abs() < 1e-6, "{g} {r}");
-        }
-    }
-
-    #[test]
-    fn array_shapes_are_checked() {
-        assert!(check_shapes(&[4, 18], &[4]).is_ok());
-        let err = check_shapes(&[4, 18], &[5]).err().unwrap();
-        assert!(
-            err.to_string()
-                .starts_with("labels: expected one label per row"),
-            "{err}"
-        );
-        let err = check_shapes(&[4, 18], &[4, 1]).err().unwrap();
-        assert!(
-            err.to_string().starts_with("labels: expected a (M,) array"),
-            "{err}"
-        );
-        for bad in [&[4, 0][..], &[72][..], &[2, 2, 18][..]] {
-            let err = check_shapes(bad, &[4]).err().unwrap();
-            assert!(
-                err.to_string().starts_with("scores: expected (M, C)"),
-                "{err}"
-            );
         }
     }
 

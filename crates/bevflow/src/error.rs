@@ -71,6 +71,35 @@ pub fn indices_below(
         .collect()
 }
 
+/// Checks the shapes of an array call on rows of class values: `argument` (`"scores"`,
+/// `"probs"`) `(M, C)` with `C >= 1`, `labels` `(M,)`.
+pub fn check_rows_and_labels(
+    argument: &'static str,
+    rows: &[usize],
+    labels: &[usize],
+) -> Result<()> {
+    let count = match *rows {
+        [count, classes] if classes >= 1 => count,
+        _ => {
+            return Err(InputError::new(
+                argument,
+                format!("expected (M, C) {argument} with C >= 1, got shape {rows:?}"),
+            ))
+        }
+    };
+    match *labels {
+        [n] if n == count => Ok(()),
+        [_] => Err(InputError::new(
+            "labels",
+            format!("expected one label per row of {argument} {rows:?}, got shape {labels:?}"),
+        )),
+        _ => Err(InputError::new(
+            "labels",
+            format!("expected a (M,) array, got shape {labels:?}"),
+        )),
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -88,5 +117,32 @@ mod tests {
     fn message_names_the_argument() {
         let e = InputError::new("vol", "expected labels 0..=17, found 20");
         assert_eq!(e.to_string(), "vol: expected labels 0..=17, found 20");
+    }
+
+    #[test]
+    fn array_shapes_are_checked() {
+        assert!(check_rows_and_labels("scores", &[4, 18], &[4]).is_ok());
+        let err = check_rows_and_labels("scores", &[4, 18], &[5])
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string()
+                .starts_with("labels: expected one label per row"),
+            "{err}"
+        );
+        let err = check_rows_and_labels("scores", &[4, 18], &[4, 1])
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string().starts_with("labels: expected a (M,) array"),
+            "{err}"
+        );
+        for bad in [&[4, 0][..], &[72][..], &[2, 2, 18][..]] {
+            let err = check_rows_and_labels("scores", bad, &[4]).err().unwrap();
+            assert!(
+                err.to_string().starts_with("scores: expected (M, C)"),
+                "{err}"
+            );
+        }
     }
 }

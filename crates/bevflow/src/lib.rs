@@ -10,7 +10,7 @@
 //! Arrays that come with a shape (from numpy) are read by [`Grid::of_volumes`],
 //! [`HistoryShape::of`], [`EgoMotion::from_array`], [`homography::from_array`],
 //! [`ransac::points`], [`estimate::map_size`], [`scan::ScanShape::of_inputs`],
-//! [`fusion::FusionShape::of_arrays`] and [`cross_entropy::check_shapes`], which check the
+//! [`fusion::FusionShape::of_arrays`] and [`error::check_rows_and_labels`], which check the
 //! shape; the Python binding (feature `python`) only borrows the arrays, calls these and
 //! the engine without the GIL, and turns the errors into Python exceptions.
 
@@ -29,6 +29,7 @@ pub mod homography;
 pub mod image;
 pub mod instances;
 pub mod lookup;
+pub mod lovasz;
 pub mod matching;
 pub mod ransac;
 pub mod refine;
