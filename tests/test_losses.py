@@ -18,6 +18,7 @@ from fsfnet.losses import (
     lovasz_softmax,
     lovasz_softmax_flat,
     lovasz_softmax_torch,
+    sample_rows,
 )
 
 
@@ -94,6 +95,20 @@ def test_all_classes_penalises_an_absent_class_and_shapes_are_checked() -> None:
     assert float(every) == pytest.approx((float(present) + 0.4) / 2, abs=1e-6)
     with pytest.raises(InputError, match="labels"):
         lovasz_softmax(probs, labels[:, :3])
+
+
+def test_sample_rows_are_distinct_uniform_and_follow_the_torch_seed() -> None:
+    torch.manual_seed(7)
+    first = sample_rows(1000, 300, torch.device("cpu"))
+    torch.manual_seed(7)
+    assert torch.equal(sample_rows(1000, 300, torch.device("cpu")), first)
+    assert first.dtype == torch.int64 and len(set(first.tolist())) == 300
+    assert int(first.min()) >= 0 and int(first.max()) < 1000
+    counts = torch.zeros(20)
+    for _ in range(2000):
+        counts += torch.bincount(sample_rows(20, 5, torch.device("cpu")), minlength=20)
+    # each index drawn with probability 5 / 20: 500 of 2000 times, binomial sd 19
+    assert float((counts - 500).abs().max()) < 100
 
 
 @pytest.mark.parametrize("classes", ["present", "all"])

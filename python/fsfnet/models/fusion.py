@@ -48,7 +48,7 @@ from torch.autograd.function import once_differentiable
 from fsfnet import _bevflow
 from fsfnet.errors import InputError
 from fsfnet.labels import NUM_LABELS
-from fsfnet.losses import cross_entropy, lovasz_softmax_flat
+from fsfnet.losses import cross_entropy, lovasz_softmax_flat, sample_rows
 from fsfnet.models.row_ops import argmax_last
 
 
@@ -617,7 +617,7 @@ def fusion_loss(
         return {"loss": zero, "ce": zero.detach(), "lovasz": zero.detach()}
     pick = None
     if cfg.lovasz_voxels is not None and labels.numel() > cfg.lovasz_voxels:
-        pick = torch.randperm(labels.numel(), device=labels.device)[: cfg.lovasz_voxels]
+        pick = sample_rows(labels.numel(), cfg.lovasz_voxels, labels.device)
     ce, sample = cross_entropy(rows, labels, pick=pick)
     if sample is not None:
         rows, labels = sample, labels[pick]
