@@ -7,7 +7,7 @@ import torch
 
 from fsfnet import _bevflow
 from fsfnet.errors import InputError
-from fsfnet.models.row_ops import argmax_last, softmax_last
+from fsfnet.models.row_ops import argmax_along, argmax_last, softmax_last
 
 
 def test_engine_softmax_and_argmax_equal_torch() -> None:
@@ -33,3 +33,15 @@ def test_scores_that_need_a_gradient_take_torchs_path() -> None:
     assert scores.grad is not None
     with pytest.raises(InputError, match="scores: expected a float32 array"):
         _bevflow.softmax_rows(scores.detach().double().numpy())
+
+
+def test_argmax_along_the_class_axis_of_a_channels_last_view_equals_torch() -> None:
+    gen = torch.Generator().manual_seed(2)
+    channels_last = torch.randn(2, 3, 5, 6, 4, 18, generator=gen)  # (b, t, x, y, z, k)
+    channels_last[1, 2, 3, 4, 0, 7:9] = 50.0  # a tie: the first of equal maxima
+    logits = channels_last.permute(0, 1, 5, 2, 3, 4)  # (b, t, k, x, y, z), as the models give
+    labels = argmax_along(logits, 2)
+    assert torch.equal(labels, logits.argmax(dim=2)) and int(labels[1, 2, 3, 4, 0]) == 7
+    contiguous = logits.contiguous()  # the classes strided: copied, same answer
+    assert torch.equal(argmax_along(contiguous, 2), labels)
+    assert torch.equal(argmax_along(contiguous.double(), 2), labels)  # torch's own path

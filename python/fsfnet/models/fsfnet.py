@@ -41,6 +41,7 @@ from fsfnet.models import checkpoint as checkpoint_file
 from fsfnet.models.fusion import QualityFusion
 from fsfnet.models.planning import PlanningHead
 from fsfnet.models.predictor import Predictor, VQMamba
+from fsfnet.models.row_ops import argmax_along
 from fsfnet.models.tokenizer import Tokenizer
 
 VARIANTS: tuple[str, ...] = ("fsfnet", "vq-mamba", "bevflow", "no-fusion")
@@ -260,18 +261,18 @@ class FSFNet(nn.Module):
             else:
                 probs = self.vq_forecast(frames, past_motion)
             if variant == "vq-mamba":
-                return _to_labels(probs.argmax(dim=2)), None
+                return _to_labels(argmax_along(probs, 2)), None
             bev = self.bev_forecast(history, ego_motion, past_motion)
             bev_labels = torch.from_numpy(bev).to(device).long()
             if variant == "no-fusion":
-                vq = probs.argmax(dim=2)
+                vq = argmax_along(probs, 2)
                 return _to_labels(torch.where(bev_labels != FREE, bev_labels, vq)), None
             band_fill = self.untrusted_band_fill(frames, bev_labels)
             fused, _ = self.fusion(bev_labels, probs, quality=quality, band_fill=band_fill)
             if history_traj is not None:
                 past = torch.from_numpy(history_traj).to(device)
                 traj = self.planning(fused.features, past)[0].float().cpu().numpy()
-            return _to_labels(fused.logits.argmax(dim=2)), traj
+            return _to_labels(argmax_along(fused.logits, 2)), traj
         finally:
             self.train(was_training)
 

@@ -26,7 +26,7 @@ from fsfnet.errors import InputError
 from fsfnet.losses import cross_entropy
 from fsfnet.models.ego_align import ALIGNED_BANDS
 from fsfnet.models.mamba import SCAN_ORDERS, Mamba2D, ResidualMamba
-from fsfnet.models.row_ops import softmax_last
+from fsfnet.models.row_ops import argmax_along, softmax_last
 from fsfnet.models.tokenizer import Tokenizer, TokenizerConfig
 
 DECODES = ("argmax", "expected")
@@ -315,7 +315,7 @@ class VQMamba(nn.Module):
             codes = self.tokenizer.encode(frames.flatten(0, 1)).unflatten(0, frames.shape[:2])
         logits, _ = self.predictor(**inputs)
         last = frames[:, :, -1]  # (b, F, x, y, z)
-        decoded = self.tokenizer.decode(codes[:, :, -1]).argmax(2)  # (b, F, x, y, z)
+        decoded = argmax_along(self.tokenizer.decode(codes[:, :, -1]), 2)  # (b, F, x, y, z)
         recon = (decoded == last).float().mean(-1)
         quality = torch.stack([cells[:, :, -1].float(), recon], dim=2)
         return self.latents_of(logits), quality

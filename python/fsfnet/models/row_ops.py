@@ -38,3 +38,10 @@ def argmax_last(scores: Tensor) -> Tensor:
         return scores.argmax(dim=-1)
     array = scores.detach().contiguous().numpy()
     return torch.from_numpy(_bevflow.argmax_rows(array, threads=torch.get_num_threads()))
+
+
+def argmax_along(scores: Tensor, dim: int) -> Tensor:
+    """``scores.argmax(dim)``, by :func:`argmax_last` with ``dim`` moved last: no copy where
+    the scores are a permuted view of channels-last ones (the models' logits and
+    probabilities ``(..., 18, X, Y, Z)`` are), where torch's CPU arg-max reads them strided."""
+    return argmax_last(scores.movedim(dim, -1))

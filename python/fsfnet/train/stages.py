@@ -27,6 +27,7 @@ from fsfnet.data.loader import collate
 from fsfnet.ego_motion import past_ego_motion
 from fsfnet.metrics import OccupancyMetrics
 from fsfnet.models.fusion import window_reconstruction
+from fsfnet.models.row_ops import argmax_along
 from fsfnet.train.low_trust import WindowKey, low_trust_world
 from fsfnet.train.trainer import Stage
 
@@ -202,7 +203,7 @@ def _scores(metrics: OccupancyMetrics, prefix: str = "") -> dict[str, float]:
 
 def _argmax_labels(logits: torch.Tensor) -> torch.Tensor:
     """``(B, T, C, X, Y, Z)`` logits -> uint8 labels ``(B, T, X, Y, Z)``."""
-    return logits.argmax(dim=2).to(torch.uint8)
+    return argmax_along(logits, 2).to(torch.uint8)
 
 
 # -- the stages -----------------------------------------------------------------------------
