@@ -346,6 +346,15 @@ def test_bad_training_settings_are_input_errors(
     assert "cannot read config file" in capsys.readouterr().err
 
 
+def test_time_kept_for_the_last_validation_by_hand() -> None:
+    from fsfnet.train.trainer import CLOSING_MARGIN, VALIDATION_SHARE, closing_reserve
+
+    assert (CLOSING_MARGIN, VALIDATION_SHARE) == (1.5, 0.15)
+    assert closing_reserve(200.0, 0.0) == 30.0  # nothing measured yet: the share
+    assert closing_reserve(200.0, 4.0) == 6.0  # 1.5 x the longest validation measured
+    assert closing_reserve(200.0, 25.0) == 30.0  # never more than the share
+
+
 def test_only_weight_matrices_decay() -> None:
     block = Mamba(8, d_state=4)
     groups = decay_groups([{"params": list(block.parameters()), "lr": 0.5}], 0.01)

@@ -34,6 +34,7 @@ from fsfnet.train.distributed import DistContext, unwrap
 
 CALIBRATION_STEPS = 3  # steps timed before a time-limited run starts planning its length
 VALIDATION_SHARE = 0.15  # part of a time budget kept for validation and checkpoints
+CLOSING_MARGIN = 1.5  # the time kept for the last validation: this x the longest one measured
 
 
 class Stage:
@@ -196,6 +197,7 @@ class Trainer:
         self.epochs = schedule.epochs
         self.max_steps = schedule.steps
         self.val_steps = schedule.val_steps  # validation inside an epoch too (best.pt only)
+        self.closing_s = 0.0  # the longest validation + checkpoint of this run, in seconds
         self.keep_margin = schedule.keep_margin
         self.module = ctx.wrap(stage.module)
         lr = schedule.lr
@@ -290,7 +292,7 @@ class Trainer:
         if self.step == 0 and self.stage.validate_at_start:
             # the untrained state is a candidate for best.pt (the fusion starts at BEV flow:
             # training must beat it on validation, or the stage hands on its starting point)
-            last = self._checkpoint(self._validate(val_loader))
+            _, last = self._validate_and_keep(val_loader)
         done_at: list[float] = []  # when each step of this run ended
         while not self._done():
             sampler = getattr(train_loader, "sampler", None)
@@ -310,7 +312,7 @@ class Trainer:
                     self._plan_for_time(done_at, time_limit_s, started, configured)
                     bar.total = self.plan.total
                 if self.val_steps and self.step % self.val_steps == 0 and not self._done():
-                    self._checkpoint(self._validate(val_loader), epoch_end=False)
+                    self._validate_and_keep(val_loader, epoch_end=False)
                 if self._done() or self._out_of_time(time_limit_s, started):
                     break
             self.epoch += 1
@@ -318,11 +320,10 @@ class Trainer:
             if out_of_time:
                 self.plan.total = self.step  # what was reached is the whole run
             if self.epoch % self.cfg.val_every == 0 or self._done():
-                metrics = self._validate(val_loader)
-                last = self._checkpoint(metrics)
+                metrics, last = self._validate_and_keep(val_loader)
         bar.close()
         if last is None:  # nothing to train (0 epochs): still hand the next stage a checkpoint
-            last = self._checkpoint(self._validate(val_loader))
+            _, last = self._validate_and_keep(val_loader)
         best = self.out_dir / "best.pt"
         return FitResult(
             best=best if self.ctx.is_main else None,
@@ -387,15 +388,27 @@ class Trainer:
     def _plan_for_time(
         self, done_at: list[float], limit: float, started: float, configured: int
     ) -> None:
-        """Shorten the schedule to the steps the rest of the time budget affords.
+        """Shorten the schedule to the steps the rest of the time budget affords, less the time
+        kept for the last validation (:func:`closing_reserve`).
 
         The pace is measured from the end of the first step (which pays for warm-up) to now,
-        loading and logging included, and re-measured at every step.
+        loading, logging and the validations within the run included, and re-measured at
+        every step.
         """
         per_step = (done_at[-1] - done_at[0]) / (len(done_at) - 1)
-        remaining = limit * (1 - VALIDATION_SHARE) - (done_at[-1] - started)
+        remaining = limit - closing_reserve(limit, self.closing_s) - (done_at[-1] - started)
         affordable = self.step + max(0, int(remaining / max(per_step, 1e-9)))
         self.plan.total = max(self.step, min(configured, affordable))
+
+    def _validate_and_keep(
+        self, val_loader: Any | None, epoch_end: bool = True
+    ) -> tuple[dict[str, float], Path]:
+        """Validate, then checkpoint (:meth:`_checkpoint`); times the two for the planner."""
+        tick = time.perf_counter()
+        metrics = self._validate(val_loader)
+        last = self._checkpoint(metrics, epoch_end=epoch_end)
+        self.closing_s = max(self.closing_s, time.perf_counter() - tick)
+        return metrics, last
 
     def _log_train(self, losses: dict[str, float], rate: float) -> None:
         self.log.write(
@@ -465,6 +478,16 @@ class Trainer:
                 save_checkpoint(self.out_dir / "best.pt", **state)
         self.ctx.barrier()
         return last
+
+
+def closing_reserve(limit_s: float, closing_s: float) -> float:
+    """Seconds of a stage's time budget ``limit_s`` kept for its last validation and
+    checkpoint: ``CLOSING_MARGIN`` x the longest validation + checkpoint measured so far
+    (``closing_s``), at most ``VALIDATION_SHARE`` of the budget, and that share until one has
+    been measured. (A fixed share left a fifth to a tenth of the demo's stages unused: the
+    tokenizer's validation takes 4 s of its 210.)"""
+    share = limit_s * VALIDATION_SHARE
+    return share if closing_s <= 0 else min(share, CLOSING_MARGIN * closing_s)
 
 
 def adamw(groups: list[dict[str, Any]], lr: float) -> torch.optim.AdamW:
