@@ -346,6 +346,29 @@ def test_bad_training_settings_are_input_errors(
     assert "cannot read config file" in capsys.readouterr().err
 
 
+def test_a_stage_s_setup_counts_against_its_time_limit(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import time
+
+    from fsfnet.train.distributed import init_distributed
+    from fsfnet.train.runner import StageRun, run_stages
+    from fsfnet.train.trainer import FitResult, Trainer
+
+    limits: list[float | None] = []
+
+    def fit(self: Trainer, *_: object, time_limit_s: float | None = None) -> FitResult:
+        limits.append(time_limit_s)
+        return FitResult(best=None, last=None, step=0, epoch=0, metrics={}, model=self.model)
+
+    monkeypatch.setattr(Trainer, "prepare", lambda self, windows: time.sleep(0.5))
+    monkeypatch.setattr(Trainer, "fit", fit)
+    run = StageRun(dataset, tmp_path, stages=("tokenizer",), time_limits={"tokenizer": 30.0})
+    run_stages(_config(), run, init_distributed("cpu"))
+    (limit,) = limits
+    assert limit is not None and 25.0 < limit <= 29.5
+
+
 def test_time_kept_for_the_last_validation_by_hand() -> None:
     from fsfnet.train.trainer import CLOSING_MARGIN, VALIDATION_SHARE, closing_reserve
 

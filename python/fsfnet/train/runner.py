@@ -5,6 +5,7 @@ keeps an earlier run from being trained over unless told to resume or overwrite.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ class StageRun:
     # empties the stage folder and trains afresh; with neither, such a stage is an error.
     resume: bool = False
     overwrite: bool = False
-    time_limits: dict[str, float] | None = None  # seconds per stage, for the demo
+    time_limits: dict[str, float] | None = None  # seconds per stage, setup included (demo)
     # The checkpoint the first of ``stages`` starts from, if not the best of the stage before
     # in ``out`` (the demo trains its no-vq fusion from the predictor of the main run).
     start: Path | None = None
@@ -137,9 +138,12 @@ def run_stages(cfg: FSFNetConfig, run: StageRun, ctx: DistContext) -> dict[str, 
     results: dict[str, FitResult] = {}
     try:
         for stage_name in run.stages:
+            began = time.perf_counter()
             trainer = _stage_trainer(cfg, run, stage_name, ctx, log)
             trainer.prepare(train_set)
             limit = (run.time_limits or {}).get(stage_name)
+            if limit is not None:  # the stage's setup (its start state, its caches) counts too
+                limit = max(1.0, limit - (time.perf_counter() - began))
             results[stage_name] = trainer.fit(train_loader, val_loader, time_limit_s=limit)
     except BaseException:
         # a run that failed before its first checkpoint leaves nothing behind
