@@ -6,7 +6,9 @@ demo's shapes (``tiny``, 64 x 64 x 16) and at the paper's (``paper``, 200 x 200 
 milliseconds, GFLOP counted by ``torch.utils.flop_counter.FlopCounterMode`` (matrix products
 and convolutions; element-wise work is not counted), and the resulting GFLOP/s as a share of
 single-thread float32 ``torch.mm`` at 512 x 512 measured in the same process, the speed the
-machine reaches on the arithmetic that dominates these models.
+machine reaches on the arithmetic that dominates these models. Beside each step, the same
+for the stage's convolution and linear calls alone, at the shapes the step gives them: the
+share the step could reach if everything around those calls were free.
 
 Usage::
 
@@ -89,12 +91,13 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
             losses["loss"].backward()
             optimizer.step()
 
-        del inputs
         seconds = _median_seconds(step, repeats)
         gflop = _flops(step)
         rows.append(
             _row(preset, f"train {name} (batch {cfg.train.batch_size})", seconds, gflop, peak)
         )
+        rows.append(_layers_alone(preset, name, module, inputs, repeats, peak))
+        del inputs
     rows.append(_unet_alone(preset, model, cfg, repeats, peak))
     model.eval()
     history = windows[0]["history"]
@@ -104,6 +107,46 @@ def measure(preset: str, data: Path, repeats: int, peak: float, scan: str) -> li
     gflop = _flops(lambda: model.forecast(history, past_motion=past))
     rows.append(_row(preset, "FSFNet.forecast (1 sequence)", seconds, gflop, peak))
     return rows
+
+
+LAYERS = (torch.nn.Conv1d, torch.nn.Conv2d, torch.nn.ConvTranspose2d, torch.nn.Linear)
+
+
+def _layers_alone(
+    preset: str,
+    name: str,
+    module: torch.nn.Module,
+    inputs: dict[str, object],
+    repeats: int,
+    peak: float,
+) -> tuple[str, ...]:
+    """A stage's convolutions and linear layers alone, each forward + backward on the input
+    one step gives it (its input's gradient only where the step needs it): what the step's
+    counted FLOPs cost with nothing around them, a bound on the step's share of sgemm speed
+    while the layers keep their shapes."""
+    seen: list[tuple[torch.nn.Module, torch.Tensor, torch.Tensor]] = []
+
+    def keep(layer: torch.nn.Module, args: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
+        x = args[0]
+        seen.append((layer, x.detach().clone().requires_grad_(x.requires_grad), out.detach()))
+
+    hooks = [m.register_forward_hook(keep) for m in module.modules() if isinstance(m, LAYERS)]
+    try:
+        module(**inputs)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    grads = [torch.randn_like(out) for _, _, out in seen]
+
+    def step() -> None:
+        for (layer, x, _), grad in zip(seen, grads, strict=True):
+            out = layer(x)
+            if out.requires_grad:  # a frozen layer on an input that needs no gradient: forward
+                out.backward(grad)
+
+    seconds = _median_seconds(step, repeats)
+    what = f"{name}: its {len(seen)} conv and linear calls alone"
+    return _row(preset, what, seconds, _flops(step), peak)
 
 
 def _unet_alone(
