@@ -173,36 +173,12 @@ def test_fused_cross_entropy_equals_torch_in_value_and_gradient(weighted: bool) 
     torch.testing.assert_close(fused_grad, torch_grad, rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.parametrize("weighted", [False, True])
-def test_cross_entropy_without_a_gradient_is_the_engine_s_loss_alone(
-    weighted: bool, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    gen = torch.Generator().manual_seed(1)
-    scores = torch.randn(700, 18, generator=gen) * 10
-    labels = torch.randint(0, 18, (700,), generator=gen)
-    weight = torch.rand(18, generator=gen) + 0.1 if weighted else None
-    calls = []
-    alone = _bevflow.softmax_cross_entropy_loss
-    monkeypatch.setattr(
-        _bevflow, "softmax_cross_entropy_loss", lambda *a, **k: calls.append(1) or alone(*a, **k)
-    )
-    pick = torch.tensor([3, 3, 699])
-    with torch.no_grad():  # a validation pass
-        loss, sample = cross_entropy(scores, labels, weight, pick)
-    assert calls == [1] and sample is not None and torch.equal(sample, scores[pick])
-    torch.testing.assert_close(loss, F.cross_entropy(scores, labels, weight=weight))
-    loss, _ = cross_entropy(scores, labels)  # no gradient wanted: the same path
-    assert calls == [1, 1] and loss.grad_fn is None
-    with pytest.raises(InputError, match="labels: label 18 at row 0"):
-        cross_entropy(scores, torch.full((700,), 18))
-
-
 def test_fused_cross_entropy_falls_back_and_refuses_a_second_backward() -> None:
     scores, labels = torch.randn(6, 3), torch.tensor([0, 1, 2, 2, 1, 0])
-    with torch.no_grad():  # not float32: torch's own
-        loss, sample = cross_entropy(scores.double(), labels)
-    assert sample is None and loss.dtype == torch.float64
-    torch.testing.assert_close(loss, F.cross_entropy(scores.double(), labels))
+    with torch.no_grad():  # no gradient wanted: torch's own, the same value
+        loss, sample = cross_entropy(scores, labels)
+    assert sample is None
+    torch.testing.assert_close(loss, F.cross_entropy(scores, labels))
     rows = scores.clone().requires_grad_()
     loss, _ = cross_entropy(rows, labels)
     loss.backward(retain_graph=True)

@@ -26,7 +26,6 @@ __all__ = [
     "selective_scan_backward",
     "selective_scan_forward",
     "softmax_cross_entropy",
-    "softmax_cross_entropy_loss",
     "softmax_rows",
     "warp",
 ]
@@ -169,14 +168,6 @@ def lookup_grad(
     ``grad = d out`` of shape ``indices.shape + (W,)``: the gradient rows summed per index.
     Every index must lie in ``0..rows``.
     """
-
-def softmax_cross_entropy_loss(
-    scores: NDArray[np.float32],
-    labels: NDArray[np.int64],
-    weight: NDArray[np.float32] | None = None,
-    threads: int | None = None,
-) -> float:
-    """The loss of :func:`softmax_cross_entropy` alone (no ``(M, C)`` gradient is written)."""
 
 def softmax_rows(scores: NDArray[np.float32], threads: int | None = None) -> NDArray[np.float32]:
     """The softmax over the last axis of ``scores`` ``(..., C)``."""

@@ -31,31 +31,21 @@ def cross_entropy(
     cross-entropy (``_bevflow.softmax_cross_entropy``): its one pass over the rows writes the
     loss and its gradient, and the backward scales that gradient and adds the sample's into it
     in place, where autograd would run a log-softmax backward and add a zero-filled ``(m, k)``
-    tensor for the sample (3-4 passes over the rows). Float32 CPU rows that need no gradient
-    (a validation pass) take the engine's loss alone (``softmax_cross_entropy_loss``), which
-    writes nothing of the rows' size, where torch's writes their log-softmax. Elsewhere
-    torch's own: other devices and dtypes, labels other than int64, a ``weight`` that needs a
-    gradient. The engine's paths take labels that are classes only (no ``ignore_index``: they
-    raise ``InputError``), and the fused backward runs once (``retain_graph`` is refused) and
-    is not differentiable again.
+    tensor for the sample (3-4 passes over the rows). Elsewhere torch's own: other devices and
+    dtypes, labels other than int64, a ``weight`` that needs a gradient. The fused path takes
+    labels that are classes only (no ``ignore_index``: it raises ``InputError``), and its
+    backward runs once (``retain_graph`` is refused) and is not differentiable again.
     """
-    engine = (
+    fused = (
         rows.device.type == "cpu"
         and rows.dtype == torch.float32
-        and rows.ndim == 2
+        and rows.requires_grad
+        and torch.is_grad_enabled()
         and labels.dtype == torch.int64
         and (weight is None or not weight.requires_grad)
     )
-    if not engine:
+    if not fused:
         return F.cross_entropy(rows, labels, weight=weight), None if pick is None else rows[pick]
-    if not (rows.requires_grad and torch.is_grad_enabled()):
-        loss = _bevflow.softmax_cross_entropy_loss(
-            rows.detach().numpy(),
-            labels.contiguous().numpy(),
-            weight=None if weight is None else weight.float().contiguous().numpy(),
-            threads=torch.get_num_threads(),
-        )
-        return torch.tensor(loss, dtype=rows.dtype), None if pick is None else rows[pick]
     loss, sample = _FusedCrossEntropy.apply(rows, labels, weight, pick)
     return loss, sample
 

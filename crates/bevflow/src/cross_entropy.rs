@@ -30,13 +30,21 @@ pub fn softmax_cross_entropy(
     weights: Option<&[f32]>,
     parallel: bool,
 ) -> Result<CrossEntropy> {
-    let Checked {
-        rows,
-        classes,
-        targets,
-        scale,
-    } = check(scores, labels, weights)?;
+    let rows = labels.len();
+    let classes = classes_of(scores.len(), rows)?;
+    if let Some(w) = weights {
+        if w.len() != classes {
+            return Err(InputError::new(
+                "weight",
+                format!("expected one weight per class ({classes}), got {}", w.len()),
+            ));
+        }
+    }
+    let targets = targets(labels, classes)?;
+    let weight_of = |t: usize| weights.map_or(1.0, |w| f64::from(w[t]));
+    let total: f64 = targets.iter().map(|&t| weight_of(t)).sum();
     let mut grad = filled_vec("scores", rows.checked_mul(classes), 0.0_f32)?;
+    let scale = 1.0 / total;
     let block = |(out, (x, t)): (&mut [f32], (&[f32], &[usize]))| {
         vectorized(
             #[inline(always)]
@@ -54,71 +62,6 @@ pub fn softmax_cross_entropy(
     Ok(CrossEntropy {
         loss: loss * scale,
         grad,
-    })
-}
-
-/// The loss of [`softmax_cross_entropy`] alone, for scores that need no gradient (a
-/// validation pass): each task's block of gradient rows is scratch, so no `(M, C)` array is
-/// written.
-pub fn softmax_cross_entropy_loss(
-    scores: &[f32],
-    labels: &[i64],
-    weights: Option<&[f32]>,
-    parallel: bool,
-) -> Result<f64> {
-    let Checked {
-        classes,
-        targets,
-        scale,
-        ..
-    } = check(scores, labels, weights)?;
-    let size = BLOCK_ROWS * classes;
-    let block = |scratch: &mut Vec<f32>, (x, t): (&[f32], &[usize])| {
-        let out = &mut scratch[..x.len()];
-        vectorized(
-            #[inline(always)]
-            || rows_block(x, t, classes, weights, scale, out),
-        )
-    };
-    let loss: f64 = if parallel {
-        let inputs = scores.par_chunks(size).zip(targets.par_chunks(BLOCK_ROWS));
-        inputs.map_init(|| vec![0.0_f32; size], block).sum()
-    } else {
-        let mut scratch = vec![0.0_f32; size];
-        let inputs = scores.chunks(size).zip(targets.chunks(BLOCK_ROWS));
-        inputs.map(|chunk| block(&mut scratch, chunk)).sum()
-    };
-    Ok(loss * scale)
-}
-
-/// The checked arguments of a call: row and class counts, the labels as indices, and one
-/// over the total weight.
-struct Checked {
-    rows: usize,
-    classes: usize,
-    targets: Vec<usize>,
-    scale: f64,
-}
-
-fn check(scores: &[f32], labels: &[i64], weights: Option<&[f32]>) -> Result<Checked> {
-    let rows = labels.len();
-    let classes = classes_of(scores.len(), rows)?;
-    if let Some(w) = weights {
-        if w.len() != classes {
-            return Err(InputError::new(
-                "weight",
-                format!("expected one weight per class ({classes}), got {}", w.len()),
-            ));
-        }
-    }
-    let targets = targets(labels, classes)?;
-    let weight_of = |t: usize| weights.map_or(1.0, |w| f64::from(w[t]));
-    let total: f64 = targets.iter().map(|&t| weight_of(t)).sum();
-    Ok(Checked {
-        rows,
-        classes,
-        targets,
-        scale: 1.0 / total,
     })
 }
 
@@ -249,33 +192,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn the_loss_alone_equals_the_fused_call_s() {
-        for (rows, weighted) in [(600, false), (1000, true), (0, false)] {
-            let (scores, labels) = case(rows, 18, 6.0);
-            let weights: Vec<f32> = (0..18).map(|c| 0.5 + c as f32 * 0.25).collect();
-            let weights = weighted.then_some(weights.as_slice());
-            for parallel in [false, true] {
-                let fused = softmax_cross_entropy(&scores, &labels, weights, parallel).unwrap();
-                let alone =
-                    softmax_cross_entropy_loss(&scores, &labels, weights, parallel).unwrap();
-                // the same blocks summed: equal serially, up to rayon's order in parallel
-                let close = (alone - fused.loss).abs() <= 1e-12 * fused.loss.abs();
-                let same = if parallel { close } else { alone == fused.loss };
-                assert!(
-                    same || (alone.is_nan() && fused.loss.is_nan()),
-                    "{alone} {}",
-                    fused.loss
-                );
-            }
-        }
-        let err = softmax_cross_entropy_loss(&[0.0; 6], &[0, 3], None, false).unwrap_err();
-        assert_eq!(
-            err.to_string(),
-            "labels: label 3 at row 1 is not a class of 0..3"
-        );
     }
 
     #[test]

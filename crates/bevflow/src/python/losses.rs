@@ -1,14 +1,12 @@
-//! Bindings of the losses with their gradients: the fused softmax cross-entropy (and its
-//! loss alone) and the Lovasz-softmax; float32 rows and int64 labels in, the loss and its
-//! gradient out, the core run without the GIL on the thread count torch uses.
+//! Bindings of the losses with their gradients: the fused softmax cross-entropy and the
+//! Lovasz-softmax; float32 rows and int64 labels in, the loss and its gradient out, the core
+//! run without the GIL on the thread count torch uses.
 
 use numpy::PyArrayDyn;
 use pyo3::prelude::*;
 
 use super::{detached, to_py, Array};
-use crate::cross_entropy::{
-    softmax_cross_entropy as core, softmax_cross_entropy_loss as loss_core,
-};
+use crate::cross_entropy::softmax_cross_entropy as core;
 use crate::error::check_rows_and_labels;
 use crate::lovasz::lovasz_softmax as lovasz_core;
 use crate::threads::check_threads;
@@ -37,33 +35,6 @@ pub(crate) fn softmax_cross_entropy<'py>(
     );
     let result = detached(py, threads.filter(|_| parallel), || core(x, t, w, parallel))?;
     Ok((result.loss, to_py(py, scores.shape(), result.grad)?))
-}
-
-/// The mean softmax cross-entropy of `scores` `(M, C)` against `labels` `(M,)` (optional class
-/// `weight` `(C,)`) alone: no gradient is written.
-#[pyfunction]
-#[pyo3(signature = (scores, labels, weight=None, threads=None))]
-pub(crate) fn softmax_cross_entropy_loss<'py>(
-    py: Python<'py>,
-    scores: &Bound<'py, PyAny>,
-    labels: &Bound<'py, PyAny>,
-    weight: Option<&Bound<'py, PyAny>>,
-    threads: Option<usize>,
-) -> PyResult<f64> {
-    let scores = Array::<f32>::read(scores, "scores", "a (M, C) float32 array")?;
-    let labels = Array::<i64>::read(labels, "labels", "an (M,) int64 array")?;
-    let weight = Array::<f32>::optional(weight, "weight", "a (C,) float32 array")?;
-    check_rows_and_labels("scores", scores.shape(), labels.shape())?;
-    check_threads(threads)?;
-    let parallel = threads.is_some_and(|n| n > 1);
-    let (x, t, w) = (
-        scores.data(),
-        labels.data(),
-        weight.as_ref().map(Array::data),
-    );
-    detached(py, threads.filter(|_| parallel), || {
-        loss_core(x, t, w, parallel)
-    })
 }
 
 /// The Lovasz-softmax loss of `probs` `(M, C)` (rows of class probabilities) against `labels`

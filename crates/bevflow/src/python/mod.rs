@@ -408,7 +408,6 @@ fn _bevflow(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fusion::fusion_forward_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(fusion::fusion_backward_voxels, m)?)?;
     m.add_function(wrap_pyfunction!(losses::softmax_cross_entropy, m)?)?;
-    m.add_function(wrap_pyfunction!(losses::softmax_cross_entropy_loss, m)?)?;
     m.add_function(wrap_pyfunction!(losses::lovasz_softmax, m)?)?;
     m.add_function(wrap_pyfunction!(lookup::lookup_grad, m)?)?;
     m.add_function(wrap_pyfunction!(rows::softmax_rows, m)?)?;
