@@ -484,8 +484,8 @@ def closing_reserve(limit_s: float, closing_s: float) -> float:
     """Seconds of a stage's time budget ``limit_s`` kept for its last validation and
     checkpoint: ``CLOSING_MARGIN`` x the longest validation + checkpoint measured so far
     (``closing_s``), at most ``VALIDATION_SHARE`` of the budget, and that share until one has
-    been measured. (A fixed share left a fifth to a tenth of the demo's stages unused: the
-    tokenizer's validation takes 4 s of its 210.)"""
+    been measured. (A fixed share left about a tenth of the demo's tokenizer stage unused: its
+    validation takes 4-5 s of its 214.)"""
     share = limit_s * VALIDATION_SHARE
     return share if closing_s <= 0 else min(share, CLOSING_MARGIN * closing_s)
 
